@@ -1,0 +1,110 @@
+"""Offscreen laparoscope rendering: RGB, probe head and shaft masks, metric depth.
+
+MuJoCo renders the ideal pinhole canvas (`twin.camera.make_canvas`); every image
+is then distorted with the same maps, so RGB, masks and depth agree with each
+other and with `K` and `dist`. Masks and depth come from a second context
+without multisampling, so that no pixel blends two object ids.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from twin.camera import circular_fov_mask
+from twin.mjcf import GEOM_GROUP_BACKGROUND, GEOM_GROUP_SHAFT
+from twin.sim import Twin
+
+
+@dataclass(frozen=True, slots=True)
+class LaparoscopeFrame:
+    """One rendered laparoscope frame.
+
+    Attributes:
+        rgb: (H, W, 3) uint8.
+        mask_head, mask_shaft: (H, W) bool, visible probe head / shaft pixels.
+        depth: (H, W) float32 metres along +z of `cam`; inf where nothing is seen.
+    """
+
+    rgb: np.ndarray
+    mask_head: np.ndarray
+    mask_shaft: np.ndarray
+    depth: np.ndarray
+
+
+class LaparoscopeRenderer:
+    """Renders the twin's laparoscope view.
+
+    Args:
+        twin: the scene.
+        show_shaft: draw the probe shaft (hide it for tests of the head alone).
+    """
+
+    def __init__(self, twin: Twin, show_shaft: bool = True) -> None:
+        self.twin = twin
+        m = twin.model
+        c = twin.canvas
+        self._rgb = mujoco.Renderer(m, c.height, c.width)
+        samples = m.vis.quality.offsamples
+        m.vis.quality.offsamples = 0
+        try:
+            self._ids = mujoco.Renderer(m, c.height, c.width)
+        finally:
+            m.vis.quality.offsamples = samples
+        self._opt = mujoco.MjvOption()
+        # MuJoCo shows geom groups 0-2 by default; the background lives in group 3.
+        self._opt.geomgroup[GEOM_GROUP_BACKGROUND] = 1
+        self._opt.geomgroup[GEOM_GROUP_SHAFT] = int(show_shaft)
+        intr = twin.config.intrinsics
+        r = twin.config.fov_mask_radius
+        self._fov = None if r is None else circular_fov_mask(intr.width, intr.height, r)
+
+    def close(self) -> None:
+        self._rgb.close()
+        self._ids.close()
+
+    def __enter__(self) -> LaparoscopeRenderer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def render_rgb(self) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of the current state."""
+        self._rgb.update_scene(self.twin.data, self.twin.camera_id, self._opt)
+        rgb = self.twin.canvas.resample(self._rgb.render())
+        if self._fov is not None:
+            rgb = rgb * self._fov[..., None].astype(np.uint8)
+        return rgb
+
+    def render_masks_depth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Head mask, shaft mask (H, W) bool and depth (H, W) float32 of the current state."""
+        r, twin = self._ids, self.twin
+        r.update_scene(twin.data, twin.camera_id, self._opt)
+        r.enable_segmentation_rendering()
+        seg = r.render()
+        r.disable_segmentation_rendering()
+        r.enable_depth_rendering()
+        depth = r.render()
+        r.disable_depth_rendering()
+        geom = np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, seg[..., 0], -1)
+        geom = twin.canvas.resample(geom.astype(np.float32), nearest=True).astype(np.int32)
+        depth = twin.canvas.resample(depth, nearest=True).astype(np.float32)
+        # Beyond the far plane nothing was drawn.
+        far = twin.model.vis.map.zfar * twin.model.stat.extent
+        depth[depth >= 0.999 * far] = np.inf
+        mask_head = geom == twin.head_geom
+        mask_shaft = geom == twin.shaft_geom
+        if self._fov is not None:
+            mask_head &= self._fov
+            mask_shaft &= self._fov
+            depth[~self._fov] = np.inf
+        return mask_head, mask_shaft, depth
+
+    def render(self) -> LaparoscopeFrame:
+        """RGB, masks and depth of the current state."""
+        rgb = self.render_rgb()
+        mask_head, mask_shaft, depth = self.render_masks_depth()
+        return LaparoscopeFrame(rgb, mask_head, mask_shaft, depth)

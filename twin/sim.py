@@ -1,0 +1,309 @@
+"""The twin: a compiled MuJoCo scene of the liver, the LUS probe and the laparoscope.
+
+`Twin` owns physics and ground truth, exposed through small named accessors
+(dm_control style). It knows nothing of tasks, rewards or estimators.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from dataclasses import dataclass  # noqa: E402
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from twin.anatomy import Patient, default_patient, embed, pinned_nodes, tetrahedralize  # noqa: E402
+from twin.camera import make_canvas  # noqa: E402
+from twin.config import DeformationPreset, SceneConfig, Trocar  # noqa: E402
+from twin.mjcf import PROBE_JOINTS, PROBE_RANGES, build_mjcf, trocar_frame  # noqa: E402
+from twin.textures import cavity_texture, liver_texture  # noqa: E402
+from twin.transforms import (  # noqa: E402
+    apply_T,
+    inv_T,
+    make_T,
+    mat_to_quat,
+    quat_to_mat,
+    rot_x,
+    rot_y,
+    rot_z,
+)
+
+
+class SimulationUnstable(RuntimeError):
+    """The physics diverged; the message names the cause and the parameter to change."""
+
+
+@dataclass(frozen=True, slots=True)
+class ProbeCommand:
+    """Probe joint targets: trocar pivots (rad), insertion (m), roll (rad), levers (rad)."""
+
+    pivot_x: float = 0.0
+    pivot_y: float = 0.0
+    insertion: float = 0.15
+    roll: float = 0.0
+    lever_l1: float = 0.0
+    lever_l2: float = 0.0
+
+    def as_array(self) -> np.ndarray:
+        return np.array(
+            [self.pivot_x, self.pivot_y, self.insertion, self.roll, self.lever_l1, self.lever_l2]
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class LaparoscopeCommand:
+    """Laparoscope pose through its trocar: pivots (rad), insertion (m), roll (rad)."""
+
+    pivot_x: float = 0.0
+    pivot_y: float = 0.0
+    insertion: float = 0.11
+    roll: float = 0.0
+
+
+def trocar_tool_pose(trocar: Trocar, pivot_x: float, pivot_y: float, insertion: float,
+                     roll: float) -> np.ndarray:
+    """(4, 4) T_world_tool of a tool through `trocar` (tool +z along its axis, inwards)."""
+    pos, quat = trocar_frame(trocar)
+    R = quat_to_mat(quat) @ rot_x(pivot_x) @ rot_y(pivot_y)
+    return make_T(R @ rot_z(roll), pos + R @ np.array([0.0, 0.0, insertion]))
+
+
+class Twin:
+    """The simulated surgical scene.
+
+    Args:
+        patient: the preoperative patient; the shipped default patient if None.
+        config: scene configuration.
+        seed: seeds the procedural textures (the same seed gives the same frames).
+    """
+
+    def __init__(self, patient: Patient | None = None, config: SceneConfig | None = None,
+                 seed: int = 0) -> None:
+        self.config = cfg = config or SceneConfig()
+        self.patient = patient or default_patient()
+        self.canvas = make_canvas(cfg.intrinsics)
+        T_wp = cfg.T_world_preop
+        vol = tetrahedralize(self.patient.liver, target_nodes=cfg.tet_nodes)
+        self.volume = vol
+        self.pinned = np.asarray(pinned_nodes(vol, self.patient), dtype=np.int64)
+        nodes_world = apply_T(T_wp, vol.nodes)
+        self._surface_embedding = embed(self.patient.liver.vertices, vol)
+        self._tumour_embeddings = [embed(t.vertices, vol) for t in self.patient.tumours]
+        self._vessel_embeddings = [embed(v.mesh.vertices, vol) for v in self.patient.vessels]
+        tet_vol = _tet_volumes(vol.nodes, vol.tets)
+        liver_mass = float(tet_vol.sum() * cfg.material.density)
+        # Planar texture coordinates seen from the front (preop x, z), in ~10 cm tiles.
+        texcoord = np.column_stack([vol.nodes[:, 0] / 0.1 + 0.5, vol.nodes[:, 2] / 0.1 + 0.5])
+        xml = build_mjcf(cfg, nodes_world, vol.tets, self.pinned, texcoord, self.canvas,
+                         liver_mass)
+        rng = np.random.default_rng(seed)
+        assets = {"liver.png": liver_texture(rng), "cavity.png": cavity_texture(rng)}
+        self.model = mujoco.MjModel.from_xml_string(xml, assets=assets)
+        self.data = mujoco.MjData(self.model)
+        self._index_model()
+        self._T_world_cam = np.eye(4)
+        self.set_laparoscope(LaparoscopeCommand())
+        self.set_probe(ProbeCommand(), teleport=True)
+        self._deformation_force = self._deformation_field()
+        self._settle()
+        self._initial_state = self._get_state()
+
+    # ------------------------------------------------------------------ set-up
+    def _index_model(self) -> None:
+        m = self.model
+        self._probe_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in PROBE_JOINTS])
+        self._probe_dof = np.array([m.jnt_dofadr[m.joint(j).id] for j in PROBE_JOINTS])
+        self._probe_act = np.array([m.actuator(j).id for j in PROBE_JOINTS])
+        self._head_body = m.body("probe_head").id
+        self._shaft_body = m.body("probe_shaft").id
+        self.head_geom = m.geom("probe_head").id
+        self.shaft_geom = m.geom("probe_shaft").id
+        self._lap_mocap = m.body_mocapid[m.body("laparoscope").id]
+        self.camera_id = m.camera("laparoscope").id
+        self._flex = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_FLEX, "liver")
+        vb = m.flex_vertbodyid[m.flex_vertadr[self._flex]:][: m.flex_vertnum[self._flex]]
+        free = vb > 0
+        dof = np.full((len(vb), 3), -1, dtype=np.int64)
+        dof[free] = m.body_dofadr[vb[free], None] + np.arange(3)
+        self._vert_dof = dof
+        self._vert_body = vb
+        self._free_vert = free
+        self._flex_dofs = dof[free].ravel()
+
+    def _deformation_field(self) -> np.ndarray:
+        """(nv,) generalised forces of the start-up deformation preset (zero for NONE)."""
+        cfg = self.config
+        qfrc = np.zeros(self.model.nv)
+        if cfg.deformation is DeformationPreset.NONE or cfg.deformation_strength == 0:
+            return qfrc
+        x = self.liver_nodes_world()
+        pin_c = x[self.pinned].mean(axis=0)
+        # Weight grows with distance from the attachment: the free left lobe and the
+        # inferior edge move most, as under insufflation and reverse-Trendelenburg tilt.
+        w = np.linalg.norm(x - pin_c, axis=1)
+        w = (w / w.max()) ** 1.5
+        accel = cfg.deformation_strength * 4.0 * np.array([0.25, 0.6, -1.0])  # m/s^2, world
+        node_mass = self.model.body_mass[self._vert_body[self._free_vert]]
+        f = w[self._free_vert, None] * accel[None] * node_mass[:, None]
+        qfrc[self._vert_dof[self._free_vert].ravel()] = f.ravel()
+        return qfrc
+
+    def _settle(self, seconds: float = 1.5) -> None:
+        self.data.qfrc_applied[:] = self._deformation_force
+        self.step(int(round(seconds / self.config.timestep)))
+        self.data.qvel[self._flex_dofs] = 0.0
+        self.data.time = 0.0
+
+    def _get_state(self) -> np.ndarray:
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, state, spec)
+        return state
+
+    def reset(self) -> None:
+        """Return to the settled start-up state (deformation applied, probe at rest)."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        mujoco.mj_setState(self.model, self.data, self._initial_state, spec)
+        mujoco.mj_forward(self.model, self.data)
+
+    # ---------------------------------------------------------------- commands
+    def set_probe(self, cmd: ProbeCommand, teleport: bool = False) -> None:
+        """Set the probe's joint targets; `teleport` also puts the joints there at rest."""
+        q = cmd.as_array()
+        lo = np.array([PROBE_RANGES[j][0] for j in PROBE_JOINTS])
+        hi = np.array([PROBE_RANGES[j][1] for j in PROBE_JOINTS])
+        if np.any(q < lo) or np.any(q > hi):
+            bad = [f"{j}={v:.4g} not in [{a}, {b}]" for j, v, a, b in zip(PROBE_JOINTS, q, lo, hi)
+                   if not a <= v <= b]
+            raise ValueError(f"probe command out of range: {', '.join(bad)}")
+        self.data.ctrl[self._probe_act] = q
+        if teleport:
+            self.data.qpos[self._probe_qpos] = q
+            self.data.qvel[self._probe_dof] = 0.0
+            mujoco.mj_forward(self.model, self.data)
+
+    def set_laparoscope(self, cmd: LaparoscopeCommand) -> None:
+        """Place the laparoscope through its trocar (kinematic: it does not touch tissue)."""
+        T = trocar_tool_pose(self.config.laparoscope_trocar, cmd.pivot_x, cmd.pivot_y,
+                             cmd.insertion, cmd.roll)
+        self.set_laparoscope_pose(T)
+
+    def set_laparoscope_pose(self, T_world_cam: np.ndarray) -> None:
+        """Place the laparoscope's optical frame (OpenCV convention) at `T_world_cam`."""
+        T = np.asarray(T_world_cam, dtype=float)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError("T_world_cam must be a finite (4, 4) transform")
+        self._T_world_cam = T.copy()
+        self.data.mocap_pos[self._lap_mocap] = T[:3, 3]
+        self.data.mocap_quat[self._lap_mocap] = mat_to_quat(T[:3, :3])
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+
+    def step(self, n: int = 1) -> None:
+        """Advance the physics by `n` timesteps, checking for divergence after each."""
+        m, d = self.model, self.data
+        for _ in range(n):
+            d.qfrc_applied[:] = self._deformation_force
+            mujoco.mj_step(m, d)
+            self._check_stable()
+
+    def _check_stable(self) -> None:
+        d, cfg = self.data, self.config
+        if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number or not np.all(np.isfinite(d.qpos)):
+            raise SimulationUnstable(
+                f"non-finite accelerations at t={d.time:.3f} s: the liver flex diverged. "
+                f"Reduce SceneConfig.timestep (now {cfg.timestep} s) or raise "
+                f"LiverMaterial.damping (now {cfg.material.damping})."
+            )
+        vmax = float(np.abs(d.qvel[self._flex_dofs]).max(initial=0.0))
+        if vmax > cfg.max_speed:
+            raise SimulationUnstable(
+                f"liver vertex speed {vmax:.3g} m/s exceeds SceneConfig.max_speed "
+                f"({cfg.max_speed} m/s) at t={d.time:.3f} s: the flex is unstable. "
+                f"Reduce SceneConfig.timestep (now {cfg.timestep} s), lower "
+                f"LiverMaterial.young (now {cfg.material.young} Pa) or slow the probe."
+            )
+
+    # ------------------------------------------------------------- GT accessors
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    def T_world_cam(self) -> np.ndarray:
+        """(4, 4) laparoscope optical frame (OpenCV convention) in world."""
+        return self._T_world_cam.copy()
+
+    def _body_pose(self, body: int) -> np.ndarray:
+        return make_T(self.data.xmat[body].reshape(3, 3), self.data.xpos[body])
+
+    def T_world_head(self) -> np.ndarray:
+        """(4, 4) probe head: origin at the tip-hemisphere centre, +z towards the tip."""
+        return self._body_pose(self._head_body)
+
+    def T_world_shaft(self) -> np.ndarray:
+        """(4, 4) probe shaft: origin at the articulation, +z along the shaft, distally."""
+        return self._body_pose(self._shaft_body)
+
+    def T_cam_head(self) -> np.ndarray:
+        return inv_T(self._T_world_cam) @ self.T_world_head()
+
+    def T_cam_shaft(self) -> np.ndarray:
+        return inv_T(self._T_world_cam) @ self.T_world_shaft()
+
+    def probe_joints(self) -> np.ndarray:
+        """(6,) probe joint positions in the order of `ProbeCommand`."""
+        return self.data.qpos[self._probe_qpos].copy()
+
+    def levers(self) -> np.ndarray:
+        """(2,) articulation angles of levers l1 (up-down) and l2 (left-right), rad."""
+        return self.data.qpos[self._probe_qpos[4:]].copy()
+
+    def contact(self) -> tuple[bool, float, np.ndarray]:
+        """Probe-liver contact: (in contact, |total force| N, (3,) force on the liver, world)."""
+        m, d = self.model, self.data
+        n = d.ncon
+        if n == 0:
+            return False, 0.0, np.zeros(3)
+        geom = d.contact.geom[:n]
+        flex = d.contact.flex[:n]
+        probe = np.isin(geom, (self.head_geom, self.shaft_geom)).any(axis=1)
+        liver = (flex == self._flex).any(axis=1)
+        idx = np.nonzero(probe & liver)[0]
+        total = np.zeros(3)
+        f6 = np.zeros(6)
+        for i in idx:
+            mujoco.mj_contactForce(m, d, int(i), f6)
+            frame = d.contact.frame[i].reshape(3, 3)
+            f = frame.T @ f6[:3]
+            # The contact normal points from the first to the second object; report the
+            # force the probe exerts on the liver.
+            total += f if geom[i, 0] in (self.head_geom, self.shaft_geom) else -f
+        return bool(len(idx)), float(np.linalg.norm(total)), total
+
+    def liver_nodes_world(self) -> np.ndarray:
+        """(N, 3) deformed tet nodes of the liver in world."""
+        f = self._flex
+        a = self.model.flex_vertadr[f]
+        return self.data.flexvert_xpos[a : a + self.model.flex_vertnum[f]].copy()
+
+    def liver_surface_world(self) -> np.ndarray:
+        """(V, 3) deformed preop liver-surface vertices in world (same order as the preop)."""
+        return self._surface_embedding.apply(self.liver_nodes_world(), self.volume.tets)
+
+    def tumours_world(self) -> list[np.ndarray]:
+        """Deformed tumour surface vertices in world, one (M, 3) array per tumour."""
+        nodes = self.liver_nodes_world()
+        return [e.apply(nodes, self.volume.tets) for e in self._tumour_embeddings]
+
+    def vessels_world(self) -> list[np.ndarray]:
+        """Deformed vessel surface vertices in world, one array per vessel."""
+        nodes = self.liver_nodes_world()
+        return [e.apply(nodes, self.volume.tets) for e in self._vessel_embeddings]
+
+
+def _tet_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    a, b, c, d = (nodes[tets[:, i]] for i in range(4))
+    return np.abs(np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a)) / 6.0
