@@ -89,8 +89,8 @@ class Trocar:
 class SceneConfig:
     """Everything that defines a compiled twin scene.
 
-    World frame: the patient lies supine; +z is up (anterior), +y is caudal, +x is
-    the patient's left. The preop frame maps into it by `T_world_preop`.
+    World frame: the patient lies supine; +x is the patient's right, +y caudal,
+    +z up (anterior). The preop frame maps into it by `T_world_preop`.
     """
 
     material: LiverMaterial = field(default_factory=LiverMaterial)
@@ -102,7 +102,7 @@ class SceneConfig:
     solver_iterations: int = 10
     liver_centre_world: tuple[float, float, float] = (0.0, 0.0, 0.10)
     laparoscope_trocar: Trocar = Trocar(position=(0.0, 0.17, 0.30), target=(0.0, 0.0, 0.12))
-    probe_trocar: Trocar = Trocar(position=(-0.17, 0.10, 0.28), target=(0.0, 0.0, 0.14))
+    probe_trocar: Trocar = Trocar(position=(0.17, 0.10, 0.28), target=(0.0, 0.0, 0.14))
     fov_mask_radius: float | None = None
     tet_nodes: int = 1600
     max_speed: float = 5.0

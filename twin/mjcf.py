@@ -20,6 +20,8 @@ PROBE_JOINTS = (
     "probe_lever_l1",
     "probe_lever_l2",
 )
+# Collision bits: the liver (flex, contype=conaffinity=1) touches the probe (2/1) and
+# the floor (4/1); the probe touches neither the floor nor itself.
 # Position-servo gains (discrete integration keeps them stable at 10 ms): stiff enough
 # that pressing 2 N on the liver deflects the head by well under a millimetre.
 _PROBE_GAINS = {
@@ -79,6 +81,8 @@ def build_mjcf(
     ppy = canvas.height / 2 - 0.5 - canvas.cy
     pixel = 1e-5  # sensor pixel pitch; only the ratio focal/pitch matters
     r, hl, sl = probe.radius, probe.head_length, probe.shaft_length
+    # The liver rests on the posterior abdominal wall; the floor supports it from below.
+    floor_z = float(nodes_world[:, 2].min()) - 0.001
     actuators = "\n".join(
         f'    <position name="{j}" joint="{j}" kp="{kp}" kv="{kv}" '
         f'ctrlrange="{PROBE_RANGES[j][0]} {PROBE_RANGES[j][1]}"/>'
@@ -107,8 +111,9 @@ def build_mjcf(
     <material name="transducer_mat" rgba="0.55 0.55 0.5 1" specular="0.5" shininess="0.5"/>
   </asset>
   <worldbody>
-    <geom name="cavity_floor" type="plane" size="0.5 0.5 0.01" pos="0 0 0.035"
-          material="cavity_mat" contype="0" conaffinity="0" group="{GEOM_GROUP_BACKGROUND}"/>
+    <geom name="cavity_floor" type="plane" size="0.5 0.5 0.01" pos="0 0 {floor_z}"
+          material="cavity_mat" contype="4" conaffinity="1" group="{GEOM_GROUP_BACKGROUND}"
+          solref="0.02 1" friction="0.5"/>
     <geom name="bowel_1" type="ellipsoid" size="0.06 0.045 0.03" pos="0.06 0.15 0.06"
           material="cavity_mat" contype="0" conaffinity="0" group="{GEOM_GROUP_BACKGROUND}"/>
     <geom name="bowel_2" type="ellipsoid" size="0.05 0.05 0.03" pos="-0.08 0.16 0.055"
@@ -134,6 +139,7 @@ def build_mjcf(
                armature="0.001"/>
         <geom name="probe_shaft" type="capsule" fromto="0 0 {-sl} 0 0 {-1.2 * r}" size="{r}"
               material="probe_mat" mass="0.15" group="{GEOM_GROUP_SHAFT}" condim="3"
+              contype="2" conaffinity="1"
               friction="{mat.friction}"/>
         <body name="probe_l1" gravcomp="1">
           <joint name="probe_lever_l1" type="hinge" axis="0 1 0" {ranges["probe_lever_l1"]}
@@ -146,6 +152,7 @@ def build_mjcf(
             <body name="probe_head" pos="0 0 {hl}" gravcomp="1">
               <geom name="probe_head" type="capsule" fromto="0 0 {-hl} 0 0 0" size="{r}"
                     material="probe_mat" mass="0.03" group="{GEOM_GROUP_HEAD}" condim="3"
+                    contype="2" conaffinity="1"
                     friction="{mat.friction}"/>
               <site name="probe_tip" pos="0 0 0" size="0.001"/>
             </body>
@@ -163,9 +170,6 @@ def build_mjcf(
       <pin id="{_vec(pinned)}"/>
     </flexcomp>
   </worldbody>
-  <contact>
-    <exclude body1="probe_shaft" body2="probe_head"/>
-  </contact>
   <actuator>
 {actuators}
   </actuator>

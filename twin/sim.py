@@ -6,21 +6,17 @@
 
 from __future__ import annotations
 
-import os
+from dataclasses import dataclass
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import mujoco
+import numpy as np
 
-from dataclasses import dataclass  # noqa: E402
-
-import mujoco  # noqa: E402
-import numpy as np  # noqa: E402
-
-from twin.anatomy import Patient, default_patient, embed, pinned_nodes, tetrahedralize  # noqa: E402
-from twin.camera import make_canvas  # noqa: E402
-from twin.config import DeformationPreset, SceneConfig, Trocar  # noqa: E402
-from twin.mjcf import PROBE_JOINTS, PROBE_RANGES, build_mjcf, trocar_frame  # noqa: E402
-from twin.textures import cavity_texture, liver_texture  # noqa: E402
-from twin.transforms import (  # noqa: E402
+from twin.anatomy import Patient, default_patient, embed, pinned_nodes, tetrahedralize
+from twin.camera import make_canvas
+from twin.config import DeformationPreset, SceneConfig, Trocar
+from twin.mjcf import PROBE_JOINTS, PROBE_RANGES, build_mjcf, trocar_frame
+from twin.textures import cavity_texture, liver_texture
+from twin.transforms import (
     apply_T,
     inv_T,
     make_T,
@@ -104,6 +100,10 @@ class Twin:
         self.model = mujoco.MjModel.from_xml_string(xml, assets=assets)
         self.data = mujoco.MjData(self.model)
         self._index_model()
+        # The preop shape is the liver at rest under gravity, carried by the organs and
+        # ligaments around it: the twin keeps that support as gravity compensation of the
+        # flex vertices, so the liver deforms only by what the scene does to it.
+        self.model.body_gravcomp[self._vert_body[self._free_vert]] = 1.0
         self._T_world_cam = np.eye(4)
         self.set_laparoscope(LaparoscopeCommand())
         self.set_probe(ProbeCommand(), teleport=True)
@@ -134,21 +134,21 @@ class Twin:
         self._flex_dofs = dof[free].ravel()
 
     def _deformation_field(self) -> np.ndarray:
-        """(nv,) generalised forces of the start-up deformation preset (zero for NONE)."""
+        """(nv,) generalised forces of the start-up deformation preset (zero for NONE).
+
+        PNEUMOPERITONEUM: the table is tilted head-up (reverse Trendelenburg, 20 deg) and
+        the insufflated abdomen no longer presses on the liver's anterior face; the
+        support beneath carries the normal part of the weight but not the caudal part
+        (g sin 20 deg = 3.4 m/s^2), and the lobes sag posteriorly (1 m/s^2). Both act
+        as a uniform body force against the pinned attachment.
+        """
         cfg = self.config
         qfrc = np.zeros(self.model.nv)
         if cfg.deformation is DeformationPreset.NONE or cfg.deformation_strength == 0:
             return qfrc
-        x = self.liver_nodes_world()
-        pin_c = x[self.pinned].mean(axis=0)
-        # Weight grows with distance from the attachment: the free left lobe and the
-        # inferior edge move most, as under insufflation and reverse-Trendelenburg tilt.
-        w = np.linalg.norm(x - pin_c, axis=1)
-        w = (w / w.max()) ** 1.5
-        accel = cfg.deformation_strength * 4.0 * np.array([0.25, 0.6, -1.0])  # m/s^2, world
+        accel = cfg.deformation_strength * np.array([0.0, 9.81 * np.sin(np.radians(20.0)), -1.0])
         node_mass = self.model.body_mass[self._vert_body[self._free_vert]]
-        f = w[self._free_vert, None] * accel[None] * node_mass[:, None]
-        qfrc[self._vert_dof[self._free_vert].ravel()] = f.ravel()
+        qfrc[self._vert_dof[self._free_vert].ravel()] = (node_mass[:, None] * accel).ravel()
         return qfrc
 
     def _settle(self, seconds: float = 1.5) -> None:
