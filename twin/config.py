@@ -99,7 +99,7 @@ class SceneConfig:
     deformation: DeformationPreset = DeformationPreset.NONE
     deformation_strength: float = 1.0
     timestep: float = 0.01
-    solver_iterations: int = 10
+    solver_iterations: int = 20
     liver_centre_world: tuple[float, float, float] = (0.0, 0.0, 0.10)
     laparoscope_trocar: Trocar = Trocar(position=(0.0, 0.17, 0.30), target=(0.0, 0.0, 0.12))
     probe_trocar: Trocar = Trocar(position=(0.17, 0.10, 0.28), target=(0.0, 0.0, 0.14))

@@ -92,7 +92,10 @@ def build_mjcf(
     return f"""<mujoco model="lustwin">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{cfg.timestep}" integrator="discrete" solver="CG"
-          iterations="{cfg.solver_iterations}" gravity="0 0 -9.81"/>
+          iterations="{cfg.solver_iterations}" gravity="0 0 -9.81">
+    <!-- A diverged state must reach twin.sim's check, not be silently reset. -->
+    <flag autoreset="disable"/>
+  </option>
   <statistic extent="1" center="0 0 0.1"/>
   <visual>
     <global offwidth="{canvas.width}" offheight="{canvas.height}"/>

@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+import logging
+import sys
 from dataclasses import dataclass
 
 import mujoco
@@ -26,6 +28,28 @@ from twin.transforms import (
     rot_y,
     rot_z,
 )
+
+
+log = logging.getLogger(__name__)
+
+# MuJoCo's discrete integrator reports its under-converged qacc_smooth solve for flex
+# stiffness (then a "singular inertia") on the first step of every scene. The constraint
+# solve that follows absorbs it (static equilibria agree across solver budgets; see
+# docs/physics.md), so the twin logs it instead of printing it to every user.
+_BENIGN_WARNINGS = (
+    "Flex stiffness is too ill-conditioned for the effective-metric",
+    "Inertia matrix is too close to singular, or the effective-metric solve",
+)
+
+
+def _mujoco_warning(msg: str) -> None:
+    if msg.startswith(_BENIGN_WARNINGS):
+        log.info("MuJoCo: %s", msg)
+    else:
+        print(f"WARNING: {msg}", file=sys.stderr)
+
+
+mujoco.set_mju_user_warning(_mujoco_warning)
 
 
 class SimulationUnstable(RuntimeError):
@@ -110,6 +134,8 @@ class Twin:
         self._deformation_force = self._deformation_field()
         self._settle()
         self._initial_state = self._get_state()
+        self._initial_nodes = self.liver_nodes_world()
+        self._initial_surface = self.liver_surface_world()
 
     # ------------------------------------------------------------------ set-up
     def _index_model(self) -> None:
@@ -151,9 +177,13 @@ class Twin:
         qfrc[self._vert_dof[self._free_vert].ravel()] = (node_mass[:, None] * accel).ravel()
         return qfrc
 
-    def _settle(self, seconds: float = 1.5) -> None:
-        self.data.qfrc_applied[:] = self._deformation_force
-        self.step(int(round(seconds / self.config.timestep)))
+    def _settle(self, max_seconds: float = 6.0, speed: float = 5e-4) -> None:
+        """Step until the liver is at rest (every vertex slower than `speed`, m/s)."""
+        dt = self.config.timestep
+        for _ in range(int(np.ceil(max_seconds / (10 * dt)))):
+            self.step(10)
+            if np.abs(self.data.qvel[self._flex_dofs]).max(initial=0.0) < speed:
+                break
         self.data.qvel[self._flex_dofs] = 0.0
         self.data.time = 0.0
 
@@ -167,6 +197,8 @@ class Twin:
         """Return to the settled start-up state (deformation applied, probe at rest)."""
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         mujoco.mj_setState(self.model, self.data, self._initial_state, spec)
+        for w in self.data.warning:
+            w.number = 0
         mujoco.mj_forward(self.model, self.data)
 
     # ---------------------------------------------------------------- commands
@@ -212,7 +244,9 @@ class Twin:
 
     def _check_stable(self) -> None:
         d, cfg = self.data, self.config
-        if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number or not np.all(np.isfinite(d.qpos)):
+        W = mujoco.mjtWarning
+        bad = sum(d.warning[w].number for w in (W.mjWARN_BADQACC, W.mjWARN_BADQVEL, W.mjWARN_BADQPOS))
+        if bad or not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
             raise SimulationUnstable(
                 f"non-finite accelerations at t={d.time:.3f} s: the liver flex diverged. "
                 f"Reduce SceneConfig.timestep (now {cfg.timestep} s) or raise "
