@@ -101,7 +101,7 @@ class SceneConfig:
     timestep: float = 0.01
     solver_iterations: int = 20
     liver_centre_world: tuple[float, float, float] = (0.0, 0.0, 0.10)
-    laparoscope_trocar: Trocar = Trocar(position=(0.0, 0.17, 0.30), target=(0.0, 0.0, 0.12))
+    laparoscope_trocar: Trocar = Trocar(position=(0.0, 0.17, 0.30), target=(0.02, 0.0, 0.12))
     probe_trocar: Trocar = Trocar(position=(0.17, 0.10, 0.28), target=(0.0, 0.0, 0.14))
     fov_mask_radius: float | None = None
     tet_nodes: int = 1600

@@ -91,6 +91,18 @@ def trocar_tool_pose(trocar: Trocar, pivot_x: float, pivot_y: float, insertion: 
     return make_T(R @ rot_z(roll), pos + R @ np.array([0.0, 0.0, insertion]))
 
 
+def trocar_pivots_towards(trocar: Trocar, point_world: np.ndarray) -> tuple[float, float]:
+    """Pivot angles (pivot_x, pivot_y) that aim a tool through `trocar` at a world point.
+
+    Inverse of `trocar_tool_pose` for the axis direction: the tool's +z is
+    Rx(a) Ry(b) e_z = (sin b, -sin a cos b, cos a cos b) in the trocar frame.
+    """
+    pos, quat = trocar_frame(trocar)
+    d = quat_to_mat(quat).T @ (np.asarray(point_world, float) - pos)
+    d /= np.linalg.norm(d)
+    return float(np.arctan2(-d[1], d[2])), float(np.arcsin(np.clip(d[0], -1.0, 1.0)))
+
+
 class Twin:
     """The simulated surgical scene.
 

@@ -1,0 +1,156 @@
+"""`lustwin bench lup`: LUP poses per second on one core, beside the sphere baselines.
+
+Masks are exact 960x540 renders of the 5 mm spherocylinder (algorithms.spherocylinder) at
+seeded random poses, so the figures do not depend on the twin. Everything runs in one
+process pinned to one CPU, with OpenCV's thread pool off; each figure is the best of a few
+repeats of a loop over all poses, which is what a shared machine lets one compare.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+
+from algorithms.lup import ContourMode, Label, LupOptions, estimate_pose, estimate_pose_from_contour
+from algorithms.lup.baselines import sphere_from_ellipse, sphere_from_rays, sphere_ransac
+from algorithms.lup.contour import extract_contour
+from algorithms.lup.hemisphere import HemisphereEstimator
+from algorithms.lup.ransac import RansacOptions, ransac
+from algorithms.spherocylinder import project_points, silhouette_mask
+
+W, H, F = 960, 540, 617.5
+K = np.array([[F, 0.0, (W - 1) / 2], [0.0, F, (H - 1) / 2], [0.0, 0.0, 1.0]])
+RADIUS, LENGTH = 0.005, 0.04
+
+THESIS = LupOptions(contour_mode=ContourMode.PIXEL_CENTRES, reclassify_rounds=0, refine=False)
+NO_REFINE = LupOptions(refine=False)
+
+
+def _random_poses(n: int, rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+    out = []
+    while len(out) < n:
+        u, v = rng.uniform(200, W - 200), rng.uniform(150, H - 150)
+        depth = rng.uniform(0.07, 0.14)
+        ray = np.linalg.solve(K, [u, v, 1.0])
+        tip = depth * ray / ray[2]
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        t_hat = tip / np.linalg.norm(tip)
+        if abs(axis @ t_hat) < np.cos(np.deg2rad(40)):  # not end-on
+            out.append((tip, axis))
+    return out
+
+
+def _best_rate(fn: Callable[[int], object], n: int, repeats: int) -> float:
+    fn(0)  # warm-up (caches, first-call imports)
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for i in range(n):
+            fn(i)
+        best = min(best, time.perf_counter() - t0)
+    return n / best
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def bench_lup(quick: bool = False) -> dict:
+    """Poses/s of LUP from a 960x540 mask and from a contour, and of the baselines.
+
+    Args:
+        quick: fewer poses and repeats (a smoke run of a few seconds).
+
+    Returns:
+        A flat dict: `*_per_s` rates, `*_ms` per-call times, the set-up and the machine.
+    """
+    n_poses, repeats = (8, 2) if quick else (40, 5)
+    rng = np.random.default_rng(0)
+    poses = _random_poses(n_poses, rng)
+    masks = [silhouette_mask(t, a, RADIUS, LENGTH, K, None, (W, H)) for t, a in poses]
+    hints = [project_points((t - 1.3 * LENGTH * a)[None], K)[0] for t, a in poses]
+    contours = [extract_contour(m) for m in masks]
+    base = [estimate_pose(m, K, None, RADIUS, back_hint_px=h) for m, h in zip(masks, hints,
+                                                                               strict=True)]
+    if not all(r.ok for r in base):
+        raise RuntimeError("bench poses must all be solvable: " +
+                           ", ".join(r.reason for r in base if not r.ok))
+    cap_px = [r.contour[r.labels == Label.CAP] for r in base]
+    cap_rays = []
+    for c in cap_px:
+        r = np.column_stack([c, np.ones(len(c))]) @ np.linalg.inv(K).T
+        cap_rays.append(r / np.linalg.norm(r, axis=1, keepdims=True))
+    thr = 1.5 / F
+
+    old_aff = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    old_threads = cv2.getNumThreads()
+    try:
+        if old_aff:
+            os.sched_setaffinity(0, {min(old_aff)})
+        cv2.setNumThreads(1)
+        g = np.random.default_rng(1)
+
+        def lup_mask(i: int, o: LupOptions | None = None) -> object:
+            return estimate_pose(masks[i], K, None, RADIUS, rng=g, options=o,
+                                 back_hint_px=hints[i])
+
+        def lup_contour(i: int, o: LupOptions | None = None) -> object:
+            c = contours[i]
+            return estimate_pose_from_contour(c.points, K, None, RADIUS, rng=g, options=o,
+                                              on_border=c.on_border, back_hint_px=hints[i])
+
+        def lup_cap(i: int) -> object:
+            est = HemisphereEstimator(cap_rays[i], base[i].m_plus, base[i].m_minus, RADIUS)
+            return ransac(est, RansacOptions(threshold=thr), g)
+
+        rates = {
+            "lup_mask_per_s": _best_rate(lup_mask, n_poses, repeats),
+            "lup_mask_no_refine_per_s": _best_rate(lambda i: lup_mask(i, NO_REFINE), n_poses,
+                                                   repeats),
+            "lup_mask_thesis_per_s": _best_rate(lambda i: lup_mask(i, THESIS), n_poses, repeats),
+            "lup_contour_per_s": _best_rate(lup_contour, n_poses, repeats),
+            "lup_contour_thesis_per_s": _best_rate(lambda i: lup_contour(i, THESIS), n_poses,
+                                                   repeats),
+            "contour_extraction_per_s": _best_rate(lambda i: extract_contour(masks[i]), n_poses,
+                                                   repeats),
+            "cap_lup_2pt_ransac_per_s": _best_rate(lup_cap, n_poses, repeats),
+            "cap_toth_hajder_3pt_ransac_per_s": _best_rate(
+                lambda i: sphere_ransac(cap_rays[i], RADIUS, thr, g), n_poses, repeats),
+            "cap_toth_hajder_ls_per_s": _best_rate(
+                lambda i: sphere_from_rays(cap_rays[i], RADIUS), n_poses, repeats),
+            "cap_ellipse_wong_per_s": _best_rate(
+                lambda i: sphere_from_ellipse(cap_px[i], K, RADIUS), n_poses, repeats),
+        }
+    finally:
+        cv2.setNumThreads(old_threads)
+        if old_aff:
+            os.sched_setaffinity(0, old_aff)
+    out: dict = {k: round(v, 1) for k, v in rates.items()}
+    out.update({k.replace("_per_s", "_ms"): round(1e3 / v, 4) for k, v in rates.items()})
+    out.update({
+        "image_wh": [W, H],
+        "focal_px": F,
+        "poses": n_poses,
+        "repeats": repeats,
+        "mean_contour_points": float(np.mean([len(c.points) for c in contours])),
+        "mean_cap_points": float(np.mean([len(c) for c in cap_px])),
+        "cpu": _cpu_name(),
+        "one_core": bool(old_aff),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+    })
+    return out

@@ -1,0 +1,227 @@
+"""`lustwin demo`: the flagship closed-loop scenario on the default patient.
+
+The probe sweeps the liver under force control, the laparoscope renders, LUP
+estimates the probe-head pose from each frame's head mask, and the run writes
+an MP4 (overlay beside the depth view), error plots against GT and a Markdown
+report. Stages that later issues add (virtual ultrasound, 6-DoF tracking,
+registration) join this loop as they land.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import cv2
+import imageio.v2 as imageio
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from algorithms.lup import estimate_pose  # noqa: E402
+from algorithms.metrics import pose_errors  # noqa: E402
+from scenarios.policies import ContactSweep  # noqa: E402
+from twin.camera import CameraIntrinsics  # noqa: E402
+from twin.config import DeformationPreset, SceneConfig  # noqa: E402
+from twin.gt import ground_truth  # noqa: E402
+from twin.render import LaparoscopeRenderer  # noqa: E402
+from twin.sim import Twin  # noqa: E402
+
+_ERROR_NAMES = ("out_of_plane", "in_plane_lateral", "in_plane_depth", "in_plane_rot",
+                "out_of_plane_rot")
+
+
+def _draw_axis(img: np.ndarray, intr: CameraIntrinsics, tip: np.ndarray, axis: np.ndarray,
+               length: float, colour: tuple[int, int, int], thickness: int) -> None:
+    pts = intr.project(np.stack([tip, tip - length * axis]))
+    if not np.all(np.isfinite(pts)):
+        return
+    p0, p1 = (tuple(int(round(c)) for c in p) for p in pts)
+    cv2.line(img, p0, p1, colour, thickness, cv2.LINE_AA)
+    cv2.circle(img, p0, 3 + thickness, colour, thickness, cv2.LINE_AA)
+
+
+def _compose(frame, gt: dict, est, intr: CameraIntrinsics, head_length: float,
+             t: float) -> np.ndarray:
+    """Left: laparoscope with GT (blue) and LUP (green) head axes and GT tumour outlines.
+    Right: metric depth with the probe masks."""
+    left = frame.rgb.copy()
+    for tum in gt["tumours_cam"]:
+        uv = intr.project(tum).astype(np.float32)
+        if len(uv) >= 3 and np.all(np.isfinite(uv)):
+            hull = cv2.convexHull(uv).astype(np.int32)
+            cv2.polylines(left, [hull], True, (255, 220, 0), 1, cv2.LINE_AA)
+    T = gt["T_cam_head"]
+    _draw_axis(left, intr, T[:3, 3], T[:3, 2], head_length, (60, 120, 255), 2)
+    if est.ok:
+        _draw_axis(left, intr, est.tip, est.axis, head_length, (0, 255, 0), 1)
+    depth = np.where(np.isfinite(frame.depth), frame.depth, 0.3)
+    d8 = np.clip((depth - 0.03) / 0.2 * 255, 0, 255).astype(np.uint8)
+    right = cv2.applyColorMap(255 - d8, cv2.COLORMAP_VIRIDIS)[..., ::-1].copy()
+    right[frame.mask_head] = (0, 255, 0)
+    right[frame.mask_shaft] = (255, 0, 255)
+    canvas = np.concatenate([left, right], axis=1)
+    label = f"t={t:5.2f}s  force={gt['contact_force']:.2f}N  LUP: {'ok' if est.ok else est.reason}"
+    cv2.putText(canvas, label, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
+                cv2.LINE_AA)
+    return canvas
+
+
+def _plot(out: Path, times: np.ndarray, errors: dict[str, np.ndarray],
+          force: np.ndarray) -> Path:
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for name in _ERROR_NAMES[:3]:
+        axes[0].plot(times, errors[name] * 1e3, label=name.replace("_", " "))
+    axes[0].set_ylabel("translation error (mm)")
+    axes[0].legend(fontsize=8)
+    for name in _ERROR_NAMES[3:]:
+        axes[1].plot(times, np.degrees(errors[name]), label=name.replace("_", " "))
+    axes[1].set_ylabel("rotation error (deg)")
+    axes[1].legend(fontsize=8)
+    axes[2].plot(times, force, color="k")
+    axes[2].set_ylabel("contact force (N)")
+    axes[2].set_xlabel("time (s)")
+    fig.suptitle("LUP on GT head masks vs twin GT (Sec. 2.4.1 error frames)")
+    fig.tight_layout()
+    path = out / "errors.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_demo(out: Path, quick: bool = False, seed: int = 0) -> Path:
+    """Run the scenario, write demo.mp4, errors.png, frame.png, report.md, summary.json.
+
+    Args:
+        out: output folder (created).
+        quick: 2 s at quarter resolution (the smoke run of `make test`), else 12 s at 960x540.
+        seed: seeds textures and RANSAC.
+
+    Returns:
+        Path of the Markdown report.
+    """
+    out.mkdir(parents=True, exist_ok=True)
+    duration, scale = (2.0, 0.25) if quick else (12.0, 0.5)
+    intr = CameraIntrinsics.laparoscope(scale=scale)
+    cfg = SceneConfig(intrinsics=intr, deformation=DeformationPreset.PNEUMOPERITONEUM)
+    t0 = time.perf_counter()
+    twin = Twin(config=cfg, seed=seed)
+    build_s = time.perf_counter() - t0
+    policy = ContactSweep(twin)
+    rng = np.random.default_rng(seed)
+    frame_dt = 0.05
+    steps = round(frame_dt / cfg.timestep)
+    n_frames = round(duration / frame_dt)
+    rows, video = [], []
+    sim_s = render_s = lup_s = 0.0
+    with LaparoscopeRenderer(twin) as renderer:
+        for _ in tqdm(range(n_frames), desc="demo", unit="frame"):
+            tic = time.perf_counter()
+            for _ in range(steps):
+                twin.set_probe(policy(twin.time, twin.contact()[1], cfg.timestep))
+                twin.step()
+            sim_s += time.perf_counter() - tic
+            tic = time.perf_counter()
+            frame = renderer.render()
+            gt = ground_truth(twin, frame)
+            render_s += time.perf_counter() - tic
+            tic = time.perf_counter()
+            est = estimate_pose(frame.mask_head, intr.K, intr.dist, cfg.probe.radius, rng=rng)
+            lup_s += time.perf_counter() - tic
+            T = gt["T_cam_head"]
+            row = {"time": twin.time, "force": gt["contact_force"], "contact": gt["contact"],
+                   "ok": est.ok, "reason": "" if est.ok else est.reason}
+            if est.ok:
+                e = pose_errors(est.tip, est.axis, T[:3, 3], T[:3, 2])
+                row.update({k: float(getattr(e, k)) for k in _ERROR_NAMES})
+            rows.append(row)
+            video.append(_compose(frame, gt, est, intr, cfg.probe.head_length, twin.time))
+
+    imageio.mimwrite(out / "demo.mp4", video, fps=round(1 / frame_dt), macro_block_size=1)
+    imageio.imwrite(out / "frame.png", video[len(video) // 2])
+    times = np.array([r["time"] for r in rows])
+    force = np.array([r["force"] for r in rows])
+    errors = {k: np.array([r.get(k, np.nan) for r in rows]) for k in _ERROR_NAMES}
+    _plot(out, times, errors, force)
+    summary = _summary(rows, errors, build_s, sim_s, render_s, lup_s, n_frames * steps,
+                       cfg.timestep, intr)
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    report = out / "report.md"
+    report.write_text(_report(summary, quick))
+    return report
+
+
+def _summary(rows, errors, build_s, sim_s, render_s, lup_s, n_steps, dt, intr) -> dict:
+    ok = np.array([r["ok"] for r in rows])
+    stats = {}
+    for k, v in errors.items():
+        v = v[np.isfinite(v)]
+        scale, unit = (1e3, "mm") if k in _ERROR_NAMES[:3] else (180 / np.pi, "deg")
+        stats[f"{k}_{unit}"] = {"mae": float(np.abs(v).mean() * scale) if v.size else None,
+                                "sd": float(v.std() * scale) if v.size else None}
+    reasons = sorted({r["reason"] for r in rows if not r["ok"]})
+    return {
+        "frames": len(rows),
+        "image": f"{intr.width}x{intr.height}",
+        "lup_success_rate": float(ok.mean()),
+        "lup_failure_reasons": reasons,
+        "contact_fraction": float(np.mean([r["contact"] for r in rows])),
+        "mean_force_N": float(np.mean([r["force"] for r in rows])),
+        "errors": stats,
+        "build_s": round(build_s, 2),
+        "sim_real_time_factor": round(n_steps * dt / sim_s, 2),
+        "render_fps": round(len(rows) / render_s, 1),
+        "lup_ms_per_frame": round(1e3 * lup_s / len(rows), 2),
+    }
+
+
+def _report(s: dict, quick: bool) -> str:
+    lines = [
+        "# lustwin demo report",
+        "",
+        f"Default patient, pneumoperitoneum preset, {s['frames']} laparoscope frames at "
+        f"{s['image']}{' (quick smoke run)' if quick else ''}. The probe sweeps the liver "
+        "holding 0.8 N; LUP (thesis Algorithm 2 with the nonlinear refinement) estimates "
+        "the 5-DoF head pose from each frame's exact head mask.",
+        "",
+        "![frame](frame.png)",
+        "",
+        "Left: laparoscope image with the GT head axis (blue), the LUP estimate (green) "
+        "and the GT tumour outlines (yellow). Right: metric depth, head (green) and shaft "
+        "(magenta) masks. Video: `demo.mp4`.",
+        "",
+        "## LUP errors against GT (Sec. 2.4.1 frames)",
+        "",
+        f"Success rate: {s['lup_success_rate']:.0%} of frames"
+        + (f" (failures: {', '.join(s['lup_failure_reasons'])})" if s["lup_failure_reasons"]
+           else "") + ".",
+        "",
+        "| component | MAE | SD |",
+        "|---|---|---|",
+    ]
+    for k, v in s["errors"].items():
+        mae = "n/a" if v["mae"] is None else f"{v['mae']:.2f}"
+        sd = "n/a" if v["sd"] is None else f"{v['sd']:.2f}"
+        lines.append(f"| {k} | {mae} | {sd} |")
+    lines += [
+        "",
+        "![errors](errors.png)",
+        "",
+        "## Run",
+        "",
+        f"- probe in contact in {s['contact_fraction']:.0%} of frames, mean force "
+        f"{s['mean_force_N']:.2f} N",
+        f"- scene build {s['build_s']} s; physics real-time factor {s['sim_real_time_factor']}; "
+        f"rendering {s['render_fps']} frames/s (RGB, masks, depth); LUP "
+        f"{s['lup_ms_per_frame']} ms/frame",
+        "",
+        "Not in this demo yet: the virtual ultrasound slice, 6-DoF tracking and the AR "
+        "overlay of the imaging plane, and the registration (they join as their issues "
+        "land).",
+        "",
+    ]
+    return "\n".join(lines)
