@@ -8,6 +8,7 @@ without multisampling, so that no pixel blends two object ids.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import mujoco
@@ -16,6 +17,22 @@ import numpy as np
 from twin.camera import circular_fov_mask
 from twin.mjcf import GEOM_GROUP_BACKGROUND, GEOM_GROUP_SHAFT
 from twin.sim import Twin
+
+
+def _headless_gl() -> None:
+    """Use EGL when MuJoCo was imported before `twin` and picked GLFW with no screen.
+
+    MuJoCo chooses its GL backend from MUJOCO_GL when it is first imported; a user
+    script that imports mujoco before twin gets GLFW, which cannot open a context
+    headless. Swapping in EGL then keeps the documented default (DESIGN.md).
+    """
+    from mujoco.rendering.classic import gl_context
+
+    glfw = getattr(gl_context.GLContext, "__module__", "").startswith("mujoco.glfw")
+    if glfw and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        from mujoco.egl import GLContext
+
+        gl_context.GLContext = GLContext
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,6 +60,7 @@ class LaparoscopeRenderer:
     """
 
     def __init__(self, twin: Twin, show_shaft: bool = True) -> None:
+        _headless_gl()
         self.twin = twin
         m = twin.model
         c = twin.canvas
@@ -53,10 +71,10 @@ class LaparoscopeRenderer:
             self._ids = mujoco.Renderer(m, c.height, c.width)
         finally:
             m.vis.quality.offsamples = samples
-        self._opt = mujoco.MjvOption()
+        self.scene_option = mujoco.MjvOption()
         # MuJoCo shows geom groups 0-2 by default; the background lives in group 3.
-        self._opt.geomgroup[GEOM_GROUP_BACKGROUND] = 1
-        self._opt.geomgroup[GEOM_GROUP_SHAFT] = int(show_shaft)
+        self.scene_option.geomgroup[GEOM_GROUP_BACKGROUND] = 1
+        self.scene_option.geomgroup[GEOM_GROUP_SHAFT] = int(show_shaft)
         intr = twin.config.intrinsics
         r = twin.config.fov_mask_radius
         self._fov = None if r is None else circular_fov_mask(intr.width, intr.height, r)
@@ -73,7 +91,7 @@ class LaparoscopeRenderer:
 
     def render_rgb(self) -> np.ndarray:
         """(H, W, 3) uint8 RGB of the current state."""
-        self._rgb.update_scene(self.twin.data, self.twin.camera_id, self._opt)
+        self._rgb.update_scene(self.twin.data, self.twin.camera_id, self.scene_option)
         rgb = self.twin.canvas.resample(self._rgb.render())
         if self._fov is not None:
             rgb = rgb * self._fov[..., None].astype(np.uint8)
@@ -82,14 +100,15 @@ class LaparoscopeRenderer:
     def render_masks_depth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Head mask, shaft mask (H, W) bool and depth (H, W) float32 of the current state."""
         r, twin = self._ids, self.twin
-        r.update_scene(twin.data, twin.camera_id, self._opt)
+        r.update_scene(twin.data, twin.camera_id, self.scene_option)
         r.enable_segmentation_rendering()
         seg = r.render()
         r.disable_segmentation_rendering()
         r.enable_depth_rendering()
         depth = r.render()
         r.disable_depth_rendering()
-        geom = np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, seg[..., 0], -1)
+        # int(): comparing an array with the enum object itself is elementwise Python.
+        geom = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
         geom = twin.canvas.resample(geom.astype(np.float32), nearest=True).astype(np.int32)
         depth = twin.canvas.resample(depth, nearest=True).astype(np.float32)
         # Beyond the far plane nothing was drawn.

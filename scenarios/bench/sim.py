@@ -47,10 +47,12 @@ def bench_sim(quick: bool = False) -> dict:
     with LaparoscopeRenderer(twin) as ren:
         ours_rgb = _rate(ren.render_rgb, n_frames)
         ours_full = _rate(ren.render, n_frames)
+        scene_option = ren.scene_option
+    # Bare MuJoCo draws the same scene (same geom groups) into an image of the output size.
     bare = mujoco.Renderer(m, intr.height, intr.width)
 
     def bare_rgb() -> np.ndarray:
-        bare.update_scene(twin.data, twin.camera_id)
+        bare.update_scene(twin.data, twin.camera_id, scene_option)
         return bare.render()
 
     def bare_full() -> None:
