@@ -121,8 +121,16 @@ def make_canvas(intr: CameraIntrinsics) -> RenderCanvas:
     pix = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
     ideal = cv2.undistortPoints(pix, intr.K, intr.dist, P=intr.K, criteria=criteria).reshape(-1, 2)
-    if not np.all(np.isfinite(ideal)):
-        raise ValueError(f"distortion {intr.dist} cannot be inverted over the image")
+    rays = np.column_stack([(ideal[:, 0] - intr.cx) / intr.fx, (ideal[:, 1] - intr.cy) / intr.fy,
+                            np.ones(len(ideal))])
+    back = intr.project(rays) if np.all(np.isfinite(ideal)) else None
+    # A distortion that is not monotonic over the image has no inverse there: the
+    # iteration then returns points that do not project back onto their pixels.
+    if back is None or np.abs(back - pix.reshape(-1, 2)).max() > 0.01:
+        raise ValueError(
+            f"distortion {intr.dist} cannot be inverted over the {intr.width}x{intr.height} "
+            "image (it folds back within the field of view); use weaker coefficients"
+        )
     # Two pixels of slack so that bilinear sampling never reads past the canvas.
     left = max(0, int(np.ceil(-ideal[:, 0].min())) + 2)
     top = max(0, int(np.ceil(-ideal[:, 1].min())) + 2)
