@@ -118,3 +118,20 @@ def test_out_of_range_probe_command_is_refused(fresh):
         fresh.set_probe(ProbeCommand(insertion=0.5))
     with pytest.raises(ValueError, match="T_world_cam"):
         fresh.set_laparoscope_pose(np.full((4, 4), np.nan))
+
+
+@pytest.mark.slow
+def test_a_generated_patient_builds_steps_and_renders(tmp_path, monkeypatch):
+    """A new patient is meshed (pytetwild, ~10-40 s), cached, simulated and rendered."""
+    from twin.anatomy import generate_patient
+    from twin.render import LaparoscopeRenderer
+
+    monkeypatch.setenv("LUSTWIN_CACHE", str(tmp_path))
+    t = Twin(patient=generate_patient(11))
+    assert t.model.nflexvert >= 1000
+    t.set_probe(PRESS)
+    t.step(100)
+    with LaparoscopeRenderer(t) as r:
+        frame = r.render()
+    assert frame.mask_head.any() and np.isfinite(frame.depth).any()
+    assert any(tmp_path.iterdir())  # the tet mesh was cached
