@@ -47,9 +47,15 @@ INLIERS = np.array([2, 3, 4, 5, 6, 8, 10, 12, 15, 20, 30])
 COMPONENTS = ["out_of_plane_mm", "in_plane_lateral_mm", "in_plane_depth_mm",
               "out_of_plane_rot_deg", "in_plane_rot_deg"]
 
-THESIS = LupOptions(contour_mode=ContourMode.PIXEL_CENTRES, reclassify_rounds=0, refine=False)
-DEBIASED = LupOptions(refine=False)
-REFINED = LupOptions()
+# Ablation of the mask experiment, from the thesis pipeline to the default one.
+MASK_METHODS = {
+    "thesis": LupOptions(contour_mode=ContourMode.PIXEL_CENTRES, reclassify_rounds=0,
+                         refine=False),
+    "thesis+refine": LupOptions(contour_mode=ContourMode.PIXEL_CENTRES, reclassify_rounds=0),
+    "edge": LupOptions(reclassify_rounds=0, refine=False),
+    "edge+reclassify": LupOptions(refine=False),
+    "edge+reclassify+refine": LupOptions(),
+}
 
 
 def _gt(pitch_rad: float, depth: float) -> tuple[np.ndarray, np.ndarray]:
@@ -136,21 +142,24 @@ def _collect(rows: list[dict]) -> dict:
 
 
 def _noisy_mask(mask: np.ndarray, rng: np.random.Generator, amp: float) -> np.ndarray:
-    # Smooth boundary noise: a blurred step plus a spatially correlated field, re-thresholded;
-    # the edge moves by about amp / 0.4 px (the blurred step's slope), correlated over ~3 px.
+    # Smooth boundary noise: a blurred step plus a spatially correlated field confined to the
+    # edge band (weight 4 f (1 - f)), re-thresholded. The edge moves by about amp / 0.4 px
+    # (0.4 /px: the slope of the sigma = 1 px blurred step), correlated over ~3 px.
     f = cv2.GaussianBlur(mask.astype(np.float32), (0, 0), 1.0)
     n = cv2.GaussianBlur(rng.standard_normal(mask.shape).astype(np.float32), (0, 0), 3.0)
     n *= amp / max(float(n.std()), 1e-9)
-    return (f + n) > 0.5
+    return (f + 4.0 * f * (1.0 - f) * n) > 0.5
 
 
 def _mask_experiment(n_poses: int, rng: np.random.Generator) -> dict:
     w, h, f = 960, 540, 617.5
     Km = np.array([[f, 0.0, (w - 1) / 2], [0.0, f, (h - 1) / 2], [0.0, 0.0, 1.0]])
-    methods = {"thesis": THESIS, "debiased": DEBIASED, "refined": REFINED}
+    methods = MASK_METHODS
     est: dict = {c: {m: [] for m in methods} for c in ("exact", "noisy")}
     gts: list = []
-    while len(gts) < n_poses:
+    tried = 0
+    failed = {c: dict.fromkeys(methods, 0) for c in est}
+    while len(gts) < n_poses and tried < 20 * n_poses:
         u, v, depth = rng.uniform(200, w - 200), rng.uniform(150, h - 150), rng.uniform(0.06, 0.15)
         ray = np.linalg.solve(Km, [u, v, 1.0])
         tip = depth * ray / ray[2]
@@ -158,12 +167,16 @@ def _mask_experiment(n_poses: int, rng: np.random.Generator) -> dict:
         axis /= np.linalg.norm(axis)
         if abs(axis @ tip) / np.linalg.norm(tip) > np.cos(np.deg2rad(35)):
             continue
+        tried += 1
         mask = silhouette_mask(tip, axis, RADIUS, LENGTH, Km, None, (w, h))
         hint = project_points((tip - 1.3 * LENGTH * axis)[None], Km)[0]
         masks = {"exact": mask, "noisy": _noisy_mask(mask, rng, 0.25)}
         results = {c: {m: estimate_pose(mk, Km, None, RADIUS, rng=rng, options=o,
                                         back_hint_px=hint) for m, o in methods.items()}
                    for c, mk in masks.items()}
+        for c, rs in results.items():
+            for m, r in rs.items():
+                failed[c][m] += not r.ok
         if not all(r.ok for rs in results.values() for r in rs.values()):
             continue  # only poses every method solves, so the comparison is paired
         gts.append((tip, axis))
@@ -172,8 +185,10 @@ def _mask_experiment(n_poses: int, rng: np.random.Generator) -> dict:
                 est[c][m].append((r.tip, r.axis))
     tip_gt = np.array([g[0] for g in gts])
     axis_gt = np.array([g[1] for g in gts])
-    out: dict = {"image_wh": [w, h], "focal_px": f, "poses": n_poses,
-                 "boundary_noise": "blurred step + correlated field (sd 0.25, 3 px), ~0.6 px"}
+    out: dict = {"image_wh": [w, h], "focal_px": f, "poses": len(gts), "poses_tried": tried,
+                 "failures": failed,
+                 "boundary_noise": "edge band field, sd 0.25 over the sigma=1 px blurred step, "
+                                   "correlated over 3 px: edge shift sd ~0.6 px"}
     for c in est:
         out[c] = {}
         for m, vals in est[c].items():
@@ -190,7 +205,8 @@ def _plot(table: dict, out_dir: pathlib.Path) -> list[str]:
     import matplotlib.pyplot as plt
 
     files = []
-    labels = {"out_of_plane_mm": "out-of-plane (mm)", "in_plane_lateral_mm": "in-plane lateral (mm)",
+    labels = {"out_of_plane_mm": "out-of-plane (mm)",
+              "in_plane_lateral_mm": "in-plane lateral (mm)",
               "in_plane_depth_mm": "in-plane depth (mm)",
               "out_of_plane_rot_deg": "out-of-plane rot. (deg)",
               "in_plane_rot_deg": "in-plane rot. (deg)"}
@@ -235,19 +251,20 @@ def _plot(table: dict, out_dir: pathlib.Path) -> list[str]:
     plt.close(fig)
     files.append("lup_inliers.png")
     mk = table["masks"]
-    fig, axs = plt.subplots(1, 2, figsize=(12, 3.6), sharey=True)
-    methods = ["thesis", "debiased", "refined"]
+    fig, axs = plt.subplots(1, 2, figsize=(13, 3.8), sharey=True)
+    methods = list(MASK_METHODS)
     xs = np.arange(len(COMPONENTS))
+    bw = 0.8 / len(methods)
     for ax, cond in zip(axs, ("exact", "noisy"), strict=True):
         for i, m in enumerate(methods):
-            ax.bar(xs + (i - 1) * 0.27, [mk[cond][m][c]["mae"] for c in COMPONENTS], 0.27,
-                   label=m)
+            ax.bar(xs + (i - (len(methods) - 1) / 2) * bw,
+                   [mk[cond][m][c]["mae"] for c in COMPONENTS], bw, label=m)
         ax.set_xticks(xs, [labels[c] for c in COMPONENTS], rotation=20, fontsize=7)
         ax.set_title(f"{cond} 960x540 masks, {mk['poses']} poses", fontsize=9)
         ax.set_yscale("log")
         ax.grid(alpha=0.3, axis="y", which="both")
     axs[0].set_ylabel("MAE (mm / deg)")
-    axs[0].legend(fontsize=8)
+    axs[0].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(out_dir / "lup_masks.png", dpi=110)
     plt.close(fig)

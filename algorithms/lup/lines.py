@@ -1,0 +1,88 @@
+# Image lines l = (a, b, c), a^2 + b^2 = 1, with l^T [u, v, 1] = 0 for points on the line (Hesse
+# normal form, undistorted pixels); interpretation-plane normal m = K^T l / |K^T l| (thesis 3.3.2).
+"""Line estimation for RANSAC and the cylinder silhouette lines of Algorithm 2 (lines 3-8)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = [
+    "LineEstimator",
+    "fit_line_tls",
+    "interpretation_normal",
+    "line_extent",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+def fit_line_tls(points: FloatArray) -> FloatArray | None:
+    """Total-least-squares line through (N, 2) pixels; None when N < 2 or the points coincide.
+
+    Returns:
+        (3,) line (a, b, c) with a^2 + b^2 = 1.
+    """
+    if points.shape[0] < 2:
+        return None
+    mu = points.mean(axis=0)
+    d = points - mu
+    sxx, syy, sxy = float(d[:, 0] @ d[:, 0]), float(d[:, 1] @ d[:, 1]), float(d[:, 0] @ d[:, 1])
+    if sxx + syy <= 1e-18:
+        return None
+    # Principal direction of the 2x2 scatter in closed form; the normal is perpendicular.
+    phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    n = np.array([-np.sin(phi), np.cos(phi)])
+    return np.array([n[0], n[1], -(n @ mu)])
+
+
+def interpretation_normal(line: FloatArray, K: FloatArray) -> FloatArray:
+    """Unit normal K^T l / |K^T l| of the plane through the optical centre and the image line.
+
+    With this normal, sign(m . X) = sign(l . [u, v, 1]) for a point X in front of the camera
+    that projects to (u, v), so outward image lines give outward plane normals.
+    """
+    m = K.T @ line
+    return m / np.linalg.norm(m)
+
+
+def line_extent(line: FloatArray, points: FloatArray) -> float:
+    """Length (pixels) of the projection of (N, 2) points onto the line direction."""
+    if points.shape[0] == 0:
+        return 0.0
+    t = points @ np.array([-line[1], line[0]])
+    return float(t.max() - t.min())
+
+
+class LineEstimator:
+    """RANSAC estimator of one image line from 2-point samples; residual = point distance (px)."""
+
+    sample_size = 2
+
+    def __init__(self, points: FloatArray) -> None:
+        """Args: points: (N, 2) undistorted pixels."""
+        if points.ndim != 2 or points.shape[1] != 2:
+            raise ValueError(f"points must be (N, 2), got {points.shape}")
+        self.points = points
+        self._hom = np.column_stack([points, np.ones(points.shape[0])])
+
+    @property
+    def num_data(self) -> int:
+        return self.points.shape[0]
+
+    def generate(self, samples: NDArray[np.int64]) -> FloatArray:
+        p, q = self.points[samples[:, 0]], self.points[samples[:, 1]]
+        d = q - p
+        nrm = np.linalg.norm(d, axis=1)
+        ok = nrm > 1e-9
+        n = np.stack([-d[ok, 1], d[ok, 0]], axis=1) / nrm[ok, None]
+        return np.c_[n, -(n * p[ok]).sum(1)]
+
+    def residuals(self, models: FloatArray) -> FloatArray:
+        return np.abs(models @ self._hom.T)
+
+    def refine(self, model: FloatArray, inliers: NDArray[np.bool_]) -> FloatArray | None:
+        line = fit_line_tls(self.points[inliers])
+        if line is None:
+            return None
+        return line if line[:2] @ model[:2] >= 0 else -line

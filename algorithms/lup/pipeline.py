@@ -1,0 +1,384 @@
+# Algorithm 2 (LUP): contour -> undistort -> RANSAC line, remove -> RANSAC line, remove ->
+# outward lines -> drop points outside the cylinder -> RANSAC hemisphere (Algorithm 1, LS on the
+# inliers, Eq. 3.5) -> axis h = unit(m+ x m-) oriented towards the cap -> optional refinement.
+"""LUP: single-shot 5-DoF probe-head pose from a mask or from contour points."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from algorithms.lup.contour import extract_contour, undistort_pixels
+from algorithms.lup.hemisphere import HemisphereEstimator, cap_residuals, fit_hemisphere_npt
+from algorithms.lup.lines import LineEstimator, fit_line_tls, interpretation_normal, line_extent
+from algorithms.lup.ransac import RansacOptions, ransac
+from algorithms.lup.refine import cross, refine_pose
+from algorithms.lup.result import Label, LupOptions, LupResult
+
+__all__ = ["estimate_pose", "estimate_pose_from_contour", "pose_from_lines_and_cap"]
+
+FloatArray = NDArray[np.float64]
+
+
+def _fail(reason: str, contour: FloatArray | None = None) -> LupResult:
+    c = np.zeros((0, 2)) if contour is None else contour
+    return LupResult(ok=False, reason=reason, contour=c,
+                     labels=np.full(c.shape[0], Label.OUTLIER.value, dtype="<U7"))
+
+
+def _check_camera(K: object, dist: object | None, radius: float
+                  ) -> tuple[FloatArray, FloatArray | None, str]:
+    try:
+        Ka = np.asarray(K, dtype=np.float64)
+    except (TypeError, ValueError):
+        return np.eye(3), None, "bad_intrinsics"
+    if Ka.shape != (3, 3) or not np.isfinite(Ka).all():
+        return np.eye(3), None, "bad_intrinsics"
+    if not (Ka[0, 0] > 0 and Ka[1, 1] > 0 and Ka[2, 0] == 0 and Ka[2, 1] == 0
+            and abs(Ka[2, 2] - 1.0) < 1e-12):
+        return np.eye(3), None, "bad_intrinsics"
+    d = None
+    if dist is not None:
+        try:
+            d = np.asarray(dist, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            return Ka, None, "bad_distortion"
+        if d.size not in (4, 5, 8, 12, 14) or not np.isfinite(d).all():
+            return Ka, None, "bad_distortion"
+    if not (np.isfinite(radius) and radius > 0):
+        return Ka, d, "bad_radius"
+    return Ka, d, ""
+
+
+def _rays(px: FloatArray, K: FloatArray) -> FloatArray:
+    r = np.column_stack([px, np.ones(px.shape[0])]) @ np.linalg.inv(K).T
+    return r / np.linalg.norm(r, axis=1, keepdims=True)
+
+
+def _ropts(thr: float, o: LupOptions) -> RansacOptions:
+    return RansacOptions(threshold=thr, confidence=o.ransac_confidence,
+                         max_iterations=o.max_ransac_iterations)
+
+
+def _orient_axis(rays: FloatArray, centre: FloatArray, radius: float, u0: FloatArray) -> float:
+    # Tangency points X_i = (s_i . C) s_i; the cap's outward normals (X_i - C)/r lean towards +h.
+    X = (rays @ centre)[:, None] * rays
+    return float(np.mean((X - centre) @ u0) / radius)
+
+
+def _looks_end_on(P: FloatArray, tol_px: float) -> bool:
+    # A head seen along its axis has an (almost) elliptical outline and no cylinder lines.
+    if P.shape[0] < 6:
+        return False
+    (cx, cy), (w, h), ang = cv2.fitEllipseDirect(P.astype(np.float32))
+    if not (w > 0 and h > 0):
+        return False
+    c, s = np.cos(np.deg2rad(ang)), np.sin(np.deg2rad(ang))
+    d = P - [cx, cy]
+    q = np.c_[(d @ [c, s]) / (0.5 * w), (d @ [-s, c]) / (0.5 * h)]
+    err = (np.linalg.norm(q, axis=1) - 1.0) * 0.5 * min(w, h)
+    return bool(np.sqrt(np.mean(err**2)) < tol_px)
+
+
+def _cap_is_seen(cap_px: FloatArray, tip: FloatArray, axis: FloatArray, m1: FloatArray,
+                 m2: FloatArray, radius: float, K: FloatArray, coverage: float) -> bool:
+    # A real cap lies ahead of the lines' tangency points and spans the strip between them; a
+    # few stray points inside the strip can fit a far, spurious sphere but do neither.
+    t1, t2 = _project(tip + radius * m1, K), _project(tip + radius * m2, K)
+    ahead = _project(tip + 1e-3 * axis, K) - _project(tip, K)
+    across = t2 - t1
+    width = float(np.linalg.norm(across))
+    if width < 1e-9 or not np.all(np.isfinite(ahead)):
+        return False
+    front = np.minimum((cap_px - t1) @ ahead, (cap_px - t2) @ ahead) > -1.0 * np.linalg.norm(
+        ahead)
+    spread = np.ptp(cap_px @ (across / width))
+    return bool(np.mean(front) >= 0.8 and spread >= coverage * width)
+
+
+def _project(X: FloatArray, K: FloatArray) -> FloatArray:
+    x = K @ X
+    return x[:2] / x[2]
+
+
+def estimate_pose_from_contour(points: object, K: object, dist: object | None = None,
+                               radius: float = 0.005, rng: np.random.Generator | None = None,
+                               options: LupOptions | None = None,
+                               on_border: NDArray[np.bool_] | None = None,
+                               back_hint_px: object | None = None) -> LupResult:
+    """LUP (Algorithm 2 lines 2-11) from unclassified contour points.
+
+    Args:
+        points: (N, 2) contour pixels (u, v) of the distorted image, ordered or not.
+        K: (3, 3) intrinsics. dist: OpenCV distortion coefficients or None.
+        radius: spherocylinder radius, metres.
+        rng: generator for RANSAC; default `np.random.default_rng(options.seed)`.
+        options: LupOptions.
+        on_border: optional (N,) True for points on the image border (never silhouette).
+        back_hint_px: optional (2,) distorted pixel on the articulation side (e.g. the centroid
+            of the shaft mask). Given it, both ends of the strip are fitted and the cap farther
+            from the hint is the tip; without it the cap with the larger consensus set is.
+
+    Returns:
+        LupResult; ok=False with a reason for degenerate input, never an exception.
+    """
+    o = options or LupOptions()
+    rng = rng if rng is not None else np.random.default_rng(o.seed)
+    K, d, why = _check_camera(K, dist, float(radius))
+    if why:
+        return _fail(why)
+    try:
+        P = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    except (TypeError, ValueError):
+        return _fail("bad_points")
+    if not np.isfinite(P).all():
+        return _fail("bad_points")
+    if back_hint_px is not None:
+        try:
+            hint_arr = np.asarray(back_hint_px, dtype=np.float64).reshape(2)
+        except (TypeError, ValueError):
+            return _fail("bad_hint")
+        if not np.isfinite(hint_arr).all():
+            return _fail("bad_hint")
+    if P.shape[0] < 2 * o.min_line_inliers + o.min_cap_inliers:
+        return _fail("too_few_points", P)
+    P = undistort_pixels(P, K, d)
+    if not np.isfinite(P).all():
+        return _fail("bad_distortion", P)
+    n = P.shape[0]
+    free = np.ones(n, bool) if on_border is None else ~np.asarray(on_border, bool).reshape(n)
+    valid = free.copy()
+    labels = np.full(n, Label.OUTLIER.value, dtype="<U7")
+    hom = np.column_stack([P, np.ones(n)])
+
+    # Lines 3-6: two RANSAC lines, each consensus set removed before the next.
+    lines, sets = [], []
+    for _ in range(2):
+        idx = np.flatnonzero(free)
+        if idx.size < o.min_line_inliers:
+            return _fail("no_cylinder_lines", P)
+        res = ransac(LineEstimator(P[idx]), _ropts(o.line_threshold_px, o), rng)
+        if res is None or res.inliers.sum() < o.min_line_inliers:
+            return _fail("no_cylinder_lines", P)
+        members = idx[res.inliers]
+        lines.append(res.model)
+        sets.append(members)
+        free[members] = False
+    # Line 7: outward orientation, the other line's points on the inner (negative) side.
+    for a, b in ((0, 1), (1, 0)):
+        if np.mean(hom[sets[b]] @ lines[a]) > 0:
+            lines[a] = -lines[a]
+    ext = [line_extent(lines[i], P[sets[i]]) for i in range(2)]
+    sep = [-np.mean(hom[sets[b]] @ lines[a]) for a, b in ((0, 1), (1, 0))]
+    # Seen end-on the outline is nearly an ellipse: the "lines" are short chords, shorter
+    # than the strip is wide.
+    if min(ext) < max(o.min_line_length_px, o.min_line_to_width * max(sep)):
+        return _fail("end_on_view", P)
+    if min(sep) < o.min_line_separation_px:
+        return _fail("lines_coincide", P)
+    inside = [np.mean(hom[sets[b]] @ lines[a] < 0) for a, b in ((0, 1), (1, 0))]
+    cosang = abs(float(lines[0][:2] @ lines[1][:2]))
+    if min(inside) < 0.9 or cosang < np.cos(np.deg2rad(o.max_line_angle_deg)):
+        if _looks_end_on(P[valid], o.line_threshold_px):
+            return _fail("end_on_view", P)
+        return _fail("lines_inconsistent" if min(inside) < 0.9 else "lines_not_a_cylinder", P)
+    m1, m2 = interpretation_normal(lines[0], K), interpretation_normal(lines[1], K)
+    u0 = cross(m1, m2)
+    if np.linalg.norm(u0) < 1e-9:
+        return _fail("lines_coincide", P)
+    u0 /= np.linalg.norm(u0)
+
+    # Line 8: points outside the strip between the lines cannot be on the cap.
+    tol = o.outside_tolerance_px
+    cand = free & (hom @ lines[0] <= tol) & (hom @ lines[1] <= tol)
+    idx = np.flatnonzero(cand)
+    if idx.size < o.min_cap_inliers:
+        return _fail("cap_not_visible", P)
+    rays = _rays(P, K)
+    focal = float(np.sqrt(K[0, 0] * K[1, 1]))
+
+    # Line 9: RANSAC on Algorithm 1 with the LS refinement of Eq. 3.5.
+    caps = []
+    for _ in range(2 if back_hint_px is not None else 1):
+        if idx.size < o.min_cap_inliers:
+            break
+        est = HemisphereEstimator(rays[idx], m1, m2, float(radius))
+        res = ransac(est, _ropts(o.cap_threshold_px / focal, o), rng)
+        if res is None or res.inliers.sum() < o.min_cap_inliers:
+            break
+        members = idx[res.inliers]
+        side = _orient_axis(rays[members], res.model, float(radius), u0)
+        caps.append((res.model, members, side))
+        idx = idx[~res.inliers]
+    if not caps:
+        return _fail("cap_not_visible", P)
+    tip, cap_set, side = caps[0]
+    back_set, back_centre = None, None
+    if len(caps) == 2 and caps[1][2] * side < 0:
+        hint = undistort_pixels(np.asarray(back_hint_px, np.float64).reshape(1, 2), K, d)[0]
+        d0 = np.linalg.norm(_project(caps[0][0], K) - hint)
+        d1 = np.linalg.norm(_project(caps[1][0], K) - hint)
+        if d1 > d0:
+            tip, cap_set, side = caps[1]
+            back_set, back_centre = caps[0][1], caps[0][0]
+        else:
+            back_set, back_centre = caps[1][1], caps[1][0]
+    if back_hint_px is not None:
+        # The tip must be the end away from the articulation: a lone cap next to the hint is the
+        # back of the head with the tip out of view.
+        hint = undistort_pixels(np.asarray(back_hint_px, np.float64).reshape(1, 2), K, d)[0]
+        mid = P[np.concatenate(sets)].mean(axis=0)
+        if np.linalg.norm(_project(tip, K) - hint) <= np.linalg.norm(mid - hint):
+            return _fail("cap_not_visible", P)
+    if abs(side) < 0.05:
+        return _fail("end_on_view", P)
+    axis_try = u0 if side > 0 else -u0
+    if not _cap_is_seen(P[cap_set], tip, axis_try, m1, m2, float(radius), K, o.min_cap_coverage):
+        return _fail("cap_not_visible", P)
+    # Line 10: the axis is parallel to both tangent planes, oriented towards the cap.
+    axis = u0 if side > 0 else -u0
+    mp_first = float(m1 @ cross(axis, tip)) > 0
+    m_plus, m_minus = (m1, m2) if mp_first else (m2, m1)
+    labels[sets[0]] = Label.LINE_PLUS.value if mp_first else Label.LINE_MINUS.value
+    labels[sets[1]] = Label.LINE_MINUS.value if mp_first else Label.LINE_PLUS.value
+    labels[cap_set] = Label.CAP.value
+    if back_set is not None:
+        labels[back_set] = Label.BACK.value
+    if not (np.isfinite(tip).all() and tip[2] > 0):
+        return _fail("cap_not_visible", P)
+
+    if o.reclassify_rounds:
+        out = _reclassify(P, hom, rays, K, valid, (lines[0], lines[1]), mp_first, tip, axis,
+                          back_centre, float(radius), focal, o)
+        if out is not None:
+            labels, tip, axis, m_plus, m_minus = out
+
+    kind = np.zeros(n, np.int8)
+    kind[labels == Label.LINE_PLUS.value] = 1
+    kind[labels == Label.LINE_MINUS.value] = -1
+    used = (labels == Label.LINE_PLUS.value) | (labels == Label.LINE_MINUS.value) | (
+        labels == Label.CAP.value)
+    ref = refine_pose(rays[used], kind[used], tip, axis, float(radius), focal, o.huber_px,
+                      o.refine_iterations if o.refine else 0)
+    tip_f, axis_f = (ref.tip, ref.axis) if o.refine else (tip, axis)
+    if not (np.isfinite(tip_f).all() and tip_f[2] > 0 and np.isfinite(axis_f).all()):
+        return _fail("refinement_diverged", P)
+    return LupResult(ok=True, reason="", tip=tip_f, axis=axis_f, cov=ref.cov, labels=labels,
+                     contour=P, tip_ransac=tip, axis_ransac=axis, m_plus=m_plus,
+                     m_minus=m_minus, rms_px=ref.rms_px)
+
+
+def _reclassify(P: FloatArray, hom: FloatArray, rays: FloatArray, K: FloatArray,
+                free: NDArray[np.bool_], lines: tuple[FloatArray, FloatArray],
+                first_is_plus: bool, tip: FloatArray, axis: FloatArray,
+                back: FloatArray | None, radius: float, focal: float, o: LupOptions
+                ) -> tuple[NDArray[np.str_], FloatArray, FloatArray, FloatArray, FloatArray] | None:
+    """Split line and cap points at the lines' tangency points with the cap, then refit.
+
+    A line's consensus set also takes the cap points within the threshold of its tangency
+    point; those bias the line and starve the hemisphere. Each point near a line goes to the
+    cap when it lies beyond the projected tangency point tip + r m (towards the tip), else to
+    the line; the lines (TLS), the hemisphere (Eq. 3.5) and the axis are then refitted. With
+    the back sphere's centre `back` known, points behind its tangency points go to 'back'.
+    """
+    thr = max(o.line_threshold_px, o.cap_threshold_px)
+    l_plus, l_minus = (lines[0], lines[1]) if first_is_plus else (lines[1], lines[0])
+    keep_back = np.zeros(P.shape[0], bool)
+    for _ in range(o.reclassify_rounds):
+        m_plus, m_minus = interpretation_normal(l_plus, K), interpretation_normal(l_minus, K)
+        tip_px = _project(tip, K)
+        ahead = _project(tip + 1e-3 * axis, K) - tip_px
+        if np.linalg.norm(ahead) < 1e-9:
+            return None
+        res_p = np.abs(hom @ l_plus)
+        res_m = np.abs(hom @ l_minus)
+        res_c = np.abs(cap_residuals(rays, tip[None, :], radius)[0]) * focal
+        near_plus = res_p <= res_m
+        t_plus = _project(tip + radius * m_plus, K)
+        t_minus = _project(tip + radius * m_minus, K)
+        beyond = np.where(near_plus, (P - t_plus) @ ahead, (P - t_minus) @ ahead) > 0
+        if back is not None:
+            b_plus = _project(back + radius * m_plus, K)
+            b_minus = _project(back + radius * m_minus, K)
+            behind = np.where(near_plus, (P - b_plus) @ ahead, (P - b_minus) @ ahead) < 0
+            res_b = np.abs(cap_residuals(rays, back[None, :], radius)[0]) * focal
+            keep_back = free & behind & (res_b <= thr)
+        else:
+            behind = np.zeros(P.shape[0], bool)
+        cap = free & ~keep_back & beyond & (res_c <= thr)
+        lp = free & ~behind & ~beyond & near_plus & (res_p <= thr)
+        lm = free & ~behind & ~beyond & ~near_plus & (res_m <= thr)
+        if min(lp.sum(), lm.sum()) < o.min_line_inliers or cap.sum() < o.min_cap_inliers:
+            return None
+        new_p, new_m = fit_line_tls(P[lp]), fit_line_tls(P[lm])
+        if new_p is None or new_m is None:
+            return None
+        l_plus = new_p if new_p[:2] @ l_plus[:2] > 0 else -new_p
+        l_minus = new_m if new_m[:2] @ l_minus[:2] > 0 else -new_m
+        m_plus, m_minus = interpretation_normal(l_plus, K), interpretation_normal(l_minus, K)
+        new_tip = fit_hemisphere_npt(rays[cap], m_plus, m_minus, radius)
+        if new_tip is None:
+            return None
+        u0 = cross(m_plus, m_minus)
+        u0 = u0 / np.linalg.norm(u0)
+        tip, axis = new_tip, (u0 if u0 @ axis > 0 else -u0)
+    out = np.full(P.shape[0], Label.OUTLIER.value, dtype="<U7")
+    out[keep_back] = Label.BACK.value
+    out[lp] = Label.LINE_PLUS.value
+    out[lm] = Label.LINE_MINUS.value
+    out[cap] = Label.CAP.value
+    if float(m_plus @ cross(axis, tip)) < 0:  # the refit swapped sides; keep the convention
+        return None
+    return out, tip, axis, m_plus, m_minus
+
+
+def estimate_pose(mask: object, K: object, dist: object | None = None, radius: float = 0.005,
+                  rng: np.random.Generator | None = None, options: LupOptions | None = None,
+                  back_hint_px: object | None = None) -> LupResult:
+    """LUP (Algorithm 2) from a probe-head mask.
+
+    Args:
+        mask: (H, W) bool, uint8 or float probe-head mask of the distorted image.
+        K: (3, 3) intrinsics. dist: OpenCV distortion coefficients or None.
+        radius: spherocylinder radius, metres.
+        rng: generator for RANSAC; default `np.random.default_rng(options.seed)`.
+        options: LupOptions.
+        back_hint_px: optional (2,) pixel on the articulation side, see
+            `estimate_pose_from_contour`.
+
+    Returns:
+        LupResult; `contour` holds the undistorted contour points, border points 'outlier'.
+    """
+    o = options or LupOptions()
+    K_, _, why = _check_camera(K, dist, float(radius))
+    if why:
+        return _fail(why)
+    c = extract_contour(mask, mode=o.contour_mode, step=o.contour_step,
+                        max_points=o.max_contour_points, min_area_px=o.min_mask_area_px,
+                        min_blob_area_px=o.min_blob_area_px)
+    if c.reason is not None:
+        return _fail(c.reason)
+    return estimate_pose_from_contour(c.points, K_, dist, radius, rng, o, on_border=c.on_border,
+                                      back_hint_px=back_hint_px)
+
+
+def pose_from_lines_and_cap(m_plus: FloatArray, m_minus: FloatArray, cap_rays: FloatArray,
+                            radius: float) -> tuple[FloatArray, FloatArray] | None:
+    """Lines 9-11 of Algorithm 2 without RANSAC: the n-point hemisphere (Eq. 3.4-3.5) and the
+    axis from the planes, for inputs known to be inliers (the sensitivity study of 3.4.1).
+
+    Args:
+        m_plus, m_minus: (3,) outward unit plane normals, cam frame.
+        cap_rays: (n, 3) unit rays of cap pixels, n >= 2.
+        radius: metres.
+
+    Returns:
+        (tip (3,), axis (3,)) or None when the system is degenerate.
+    """
+    tip = fit_hemisphere_npt(cap_rays, m_plus, m_minus, radius)
+    if tip is None:
+        return None
+    u0 = cross(m_plus, m_minus)
+    u0 /= np.linalg.norm(u0)
+    return tip, (u0 if _orient_axis(cap_rays, tip, radius, u0) > 0 else -u0)
