@@ -44,7 +44,9 @@ class CameraIntrinsics:
     def __post_init__(self) -> None:
         dist = np.asarray(self.dist, dtype=float).reshape(-1)
         if dist.shape != (5,):
-            raise ValueError(f"dist must have 5 coefficients (k1, k2, p1, p2, k3), got {dist.shape}")
+            raise ValueError(
+                f"dist must have 5 coefficients (k1, k2, p1, p2, k3), got {dist.shape}"
+            )
         object.__setattr__(self, "dist", dist)
         if self.width < 8 or self.height < 8:
             raise ValueError(f"image size {self.width}x{self.height} is too small (min 8x8)")

@@ -29,7 +29,6 @@ from twin.transforms import (
     rot_z,
 )
 
-
 log = logging.getLogger(__name__)
 
 # MuJoCo's discrete integrator reports its under-converged qacc_smooth solve for flex
@@ -220,8 +219,8 @@ class Twin:
         lo = np.array([PROBE_RANGES[j][0] for j in PROBE_JOINTS])
         hi = np.array([PROBE_RANGES[j][1] for j in PROBE_JOINTS])
         if np.any(q < lo) or np.any(q > hi):
-            bad = [f"{j}={v:.4g} not in [{a}, {b}]" for j, v, a, b in zip(PROBE_JOINTS, q, lo, hi)
-                   if not a <= v <= b]
+            bad = [f"{j}={v:.4g} not in [{a}, {b}]"
+                   for j, v, a, b in zip(PROBE_JOINTS, q, lo, hi, strict=True) if not a <= v <= b]
             raise ValueError(f"probe command out of range: {', '.join(bad)}")
         self.data.ctrl[self._probe_act] = q
         if teleport:
@@ -257,7 +256,8 @@ class Twin:
     def _check_stable(self) -> None:
         d, cfg = self.data, self.config
         W = mujoco.mjtWarning
-        bad = sum(d.warning[w].number for w in (W.mjWARN_BADQACC, W.mjWARN_BADQVEL, W.mjWARN_BADQPOS))
+        bad = sum(d.warning[w].number
+                  for w in (W.mjWARN_BADQACC, W.mjWARN_BADQVEL, W.mjWARN_BADQPOS))
         if bad or not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
             raise SimulationUnstable(
                 f"non-finite accelerations at t={d.time:.3f} s: the liver flex diverged. "

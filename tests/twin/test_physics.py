@@ -41,7 +41,7 @@ def test_tumours_follow_their_tetrahedra(fresh):
     _press(fresh)
     nodes = fresh.liver_nodes_world()
     for emb, t_before, t_after in zip(fresh._tumour_embeddings, tumours_before,
-                                      fresh.tumours_world()):
+                                      fresh.tumours_world(), strict=True):
         # Exactly the barycentric interpolation of the simulated nodes...
         expect = np.einsum("pk,pkj->pj", emb.bary, nodes[fresh.volume.tets[emb.tet]])
         np.testing.assert_allclose(t_after, expect, atol=1e-12)
@@ -49,7 +49,7 @@ def test_tumours_follow_their_tetrahedra(fresh):
         node_move = np.linalg.norm(nodes - fresh._initial_nodes, axis=1)
         assert np.linalg.norm(t_after - t_before, axis=1).max() <= node_move.max() + 1e-12
     moved = max(np.linalg.norm(a - b, axis=1).max()
-                for a, b in zip(fresh.tumours_world(), tumours_before))
+                for a, b in zip(fresh.tumours_world(), tumours_before, strict=True))
     assert moved > 1e-5
 
 

@@ -40,7 +40,8 @@ probe_poses = st.builds(
 )
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(cmd=probe_poses)
 def test_rendered_head_mask_matches_analytic_silhouette(twin, head_renderer, cmd):
     twin.set_probe(cmd, teleport=True)
