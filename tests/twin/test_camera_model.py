@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from algorithms.metrics import silhouette_iou
 from algorithms.spherocylinder import silhouette_mask
 from twin.camera import CameraIntrinsics, make_canvas
 from twin.config import SceneConfig
@@ -40,8 +41,7 @@ def test_head_mask_matches_analytic_silhouette_for_odd_intrinsics(odd_twin, cmd)
     fov = r._fov
     analytic &= fov
     assert analytic.sum() > 300
-    iou = (rendered & analytic).sum() / (rendered | analytic).sum()
-    assert iou >= 0.95
+    assert silhouette_iou(rendered, analytic) >= 0.95
 
 
 def test_circular_field_of_view_blanks_the_corners(odd_twin):

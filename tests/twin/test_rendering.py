@@ -6,14 +6,11 @@ import numpy as np
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
+from algorithms.metrics import silhouette_iou
 from algorithms.spherocylinder import silhouette_mask
 from twin.gt import ground_truth
 from twin.sim import ProbeCommand, Twin
 from twin.transforms import apply_T, inv_T, make_T
-
-
-def silhouette_iou(a: np.ndarray, b: np.ndarray) -> float:
-    return float((a & b).sum() / max((a | b).sum(), 1))
 
 
 def _head_in_cam(twin: Twin) -> tuple[np.ndarray, np.ndarray]:
