@@ -185,7 +185,7 @@ class Twin:
             return qfrc
         accel = cfg.deformation_strength * np.array([0.0, 9.81 * np.sin(np.radians(20.0)), -1.0])
         node_mass = self.model.body_mass[self._vert_body[self._free_vert]]
-        qfrc[self._vert_dof[self._free_vert].ravel()] = (node_mass[:, None] * accel).ravel()
+        qfrc[self._flex_dofs] = (node_mass[:, None] * accel).ravel()
         return qfrc
 
     def _settle(self, max_seconds: float = 6.0, speed: float = 5e-4) -> None:
