@@ -130,7 +130,12 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0) -> Path:
             gt = ground_truth(twin, frame)
             render_s += time.perf_counter() - tic
             tic = time.perf_counter()
-            est = estimate_pose(frame.mask_head, intr.K, intr.dist, cfg.probe.radius, rng=rng)
+            # The shaft tells LUP which end of the head is the articulation (a capsule
+            # looks alike from both ends).
+            back = (np.argwhere(frame.mask_shaft).mean(axis=0)[::-1]
+                    if frame.mask_shaft.any() else None)
+            est = estimate_pose(frame.mask_head, intr.K, intr.dist, cfg.probe.radius, rng=rng,
+                                back_hint_px=back)
             lup_s += time.perf_counter() - tic
             T = gt["T_cam_head"]
             row = {"time": twin.time, "force": gt["contact_force"], "contact": gt["contact"],

@@ -7,6 +7,7 @@ from typing import Any
 from twin.render import LaparoscopeFrame
 from twin.sim import Twin
 from twin.transforms import apply_T, inv_T
+from twin.ultrasound.probe import UltrasoundFrame
 
 
 def ground_truth(twin: Twin, frame: LaparoscopeFrame) -> dict[str, Any]:
@@ -41,3 +42,19 @@ def ground_truth(twin: Twin, frame: LaparoscopeFrame) -> dict[str, Any]:
         "vessels_cam": [apply_T(T_cam_world, v) for v in twin.vessels_world()],
     }
 
+
+
+def ultrasound_ground_truth(us_frame: UltrasoundFrame) -> dict[str, Any]:
+    """The DESIGN.md ultrasound GT fields of one `twin.ultrasound.UltrasoundFrame`.
+
+    Returns:
+        `T_head_us` (4, 4), `us_scale` (2,) m/px, `us_labels` (h, w) uint8,
+        `us_tumour_mask` (h, w) bool and `coupled` bool; merge it into `ground_truth`.
+    """
+    return {
+        "T_head_us": us_frame.T_head_us.copy(),
+        "us_scale": us_frame.scale.copy(),
+        "us_labels": us_frame.labels,
+        "us_tumour_mask": us_frame.tumour_mask,
+        "coupled": bool(us_frame.coupled),
+    }

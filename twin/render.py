@@ -109,13 +109,18 @@ class LaparoscopeRenderer:
         r.disable_depth_rendering()
         # int(): comparing an array with the enum object itself is elementwise Python.
         geom = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
-        geom = twin.canvas.resample(geom.astype(np.float32), nearest=True).astype(np.int32)
+        # Each mask is resampled as a soft image and cut at one half: the edge then falls
+        # between the canvas samples that straddle it, where nearest-neighbour resampling
+        # would add up to half a canvas pixel of jitter to the pixel quantisation.
+        masks = np.stack([geom == twin.head_geom, geom == twin.shaft_geom], axis=-1)
+        masks = twin.canvas.resample(masks.astype(np.float32)) >= 0.5
+        if masks.ndim == 2:  # cv2.remap drops a trailing axis of length 1
+            masks = masks[..., None]
+        mask_head, mask_shaft = masks[..., 0], masks[..., 1]
         depth = twin.canvas.resample(depth, nearest=True).astype(np.float32)
         # Beyond the far plane nothing was drawn.
         far = twin.model.vis.map.zfar * twin.model.stat.extent
         depth[depth >= 0.999 * far] = np.inf
-        mask_head = geom == twin.head_geom
-        mask_shaft = geom == twin.shaft_geom
         if self._fov is not None:
             mask_head &= self._fov
             mask_shaft &= self._fov

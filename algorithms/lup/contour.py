@@ -85,14 +85,16 @@ def _subpixel_shift(P: FloatArray, n: FloatArray, soft: NDArray[np.float32]) -> 
     j = np.argmax(cross, axis=1)
     rows = np.arange(P.shape[0])
     a, b = prof[rows, j], prof[rows, j + 1]
-    frac = np.where(np.abs(a - b) > 1e-6, (a - 0.5) / (a - b), 0.5)
+    den = a - b
+    frac = np.divide(a - 0.5, den, out=np.full_like(den, 0.5), where=np.abs(den) > 1e-6)
     off = offs[j] + frac * (offs[1] - offs[0])
     return P + np.where(has, off, 0.0)[:, None] * n
 
 
 def extract_contour(mask: NDArray, mode: ContourMode = ContourMode.EDGE_CORRECTED,
                     step: int = 2, max_points: int = 600, min_area_px: float = 150.0,
-                    min_blob_area_px: float = 30.0, normal_span: int = 3) -> MaskContour:
+                    min_blob_area_px: float = 30.0, normal_span: int = 3,
+                    valid: NDArray[np.bool_] | None = None) -> MaskContour:
     """Ordered outer contour of the single blob of a probe-head mask.
 
     Args:
@@ -104,6 +106,9 @@ def extract_contour(mask: NDArray, mode: ContourMode = ContourMode.EDGE_CORRECTE
         min_area_px: smallest blob accepted as a probe head.
         min_blob_area_px: blobs smaller than this are ignored as specks.
         normal_span: half-width (border points) of the finite difference for normals.
+        valid: optional (H, W) bool image region that was observed (e.g. the laparoscope's
+            circular field of view); contour points within 2 px of its edge are flagged like
+            points on the image border.
 
     Returns:
         MaskContour, with `reason` set when the mask has no usable single blob.
@@ -139,6 +144,11 @@ def extract_contour(mask: NDArray, mode: ContourMode = ContourMode.EDGE_CORRECTE
     P = full[idx]
     h, w = binary.shape
     on_border = (P[:, 0] <= 0) | (P[:, 1] <= 0) | (P[:, 0] >= w - 1) | (P[:, 1] >= h - 1)
+    if valid is not None:
+        v = np.asarray(valid, dtype=np.uint8)
+        if v.shape == binary.shape:
+            inner = cv2.erode(v, np.ones((3, 3), np.uint8), iterations=2)
+            on_border |= inner[P[:, 1].astype(np.intp), P[:, 0].astype(np.intp)] == 0
     if mode is not ContourMode.PIXEL_CENTRES and full.shape[0] > 2 * normal_span:
         n = _outward_normals(full, idx, normal_span)
         if mode is ContourMode.SUBPIXEL and soft is not None:

@@ -69,11 +69,13 @@ def fit_hemisphere_2pt_batch(s1: FloatArray, s2: FloatArray, m_plus: FloatArray,
                              m_minus: FloatArray, radius: float) -> FloatArray:
     """Algorithm 1 on (B, 3) pairs of rays at once; (B, 3) centres, NaN rows where invalid."""
     a, b, c = s1 + m_plus, s1 + m_minus, s2 + m_plus  # the columns of Q, rows of Q^T
-    bc, ca, ab = _cross(b, c), _cross(c, a), _cross(a, b)
+    # Cramer's rule for Q^T t = 1: t = (b x c + c x a + a x b) / det, with det = a . (b x c);
+    # b x c + c x a + a x b = (b - a) x (c - a), and b - a = m- - m+, c - a = s2 - s1.
+    bc = _cross(b, c)
     det = (a * bc).sum(-1)
     ok = np.abs(det) > 1e-10
-    # Cramer's rule for Q^T t = 1: t = (b x c + c x a + a x b) / det; no LAPACK call per batch.
-    t = (bc + ca + ab) / np.where(ok, det, 1.0)[:, None]
+    t = _cross(np.broadcast_to(m_minus - m_plus, s1.shape), s2 - s1)
+    t /= np.where(ok, det, 1.0)[:, None]
     t[~ok] = np.nan
     return centre_from_scaled_ray(t, radius)
 
@@ -123,10 +125,9 @@ def cap_residuals(rays: FloatArray, centres: FloatArray, radius: float) -> Float
         (M, N): angle(ray, centre) - asin(radius / |centre|); positive outside the silhouette.
     """
     d = np.sqrt((centres * centres).sum(1))
-    ch = centres / d[:, None]
-    cosang = ch @ rays.T
-    sinang = np.sqrt(np.maximum(1.0 - cosang * cosang, 0.0))
-    return np.arctan2(sinang, cosang) - np.arcsin(np.clip(radius / d, 0.0, 1.0))[:, None]
+    cosang = (centres / d[:, None]) @ rays.T
+    # arccos is accurate to ~eps/sin(angle), 1e-14 rad at the > 0.5 deg cones of a visible cap.
+    return np.arccos(np.clip(cosang, -1.0, 1.0)) - np.arcsin(np.clip(radius / d, 0.0, 1.0))[:, None]
 
 
 class HemisphereEstimator:

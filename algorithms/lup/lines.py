@@ -72,11 +72,15 @@ class LineEstimator:
 
     def generate(self, samples: NDArray[np.int64]) -> FloatArray:
         p, q = self.points[samples[:, 0]], self.points[samples[:, 1]]
-        d = q - p
-        nrm = np.linalg.norm(d, axis=1)
+        dx, dy = q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]
+        nrm = np.hypot(dx, dy)
         ok = nrm > 1e-9
-        n = np.stack([-d[ok, 1], d[ok, 0]], axis=1) / nrm[ok, None]
-        return np.c_[n, -(n * p[ok]).sum(1)]
+        inv = 1.0 / np.where(ok, nrm, 1.0)
+        out = np.empty((samples.shape[0], 3))
+        out[:, 0] = -dy * inv
+        out[:, 1] = dx * inv
+        out[:, 2] = -(out[:, 0] * p[:, 0] + out[:, 1] * p[:, 1])
+        return out if ok.all() else out[ok]
 
     def residuals(self, models: FloatArray) -> FloatArray:
         return np.abs(models @ self._hom.T)

@@ -5,13 +5,20 @@
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from algorithms.lup.classify import (
+    cap_is_seen,
+    end_side,
+    looks_end_on,
+    orient_axis,
+    project,
+    reclassify,
+)
 from algorithms.lup.contour import extract_contour, undistort_pixels
-from algorithms.lup.hemisphere import HemisphereEstimator, cap_residuals, fit_hemisphere_npt
-from algorithms.lup.lines import LineEstimator, fit_line_tls, interpretation_normal, line_extent
+from algorithms.lup.hemisphere import HemisphereEstimator, fit_hemisphere_npt
+from algorithms.lup.lines import LineEstimator, interpretation_normal, line_extent
 from algorithms.lup.ransac import RansacOptions, ransac
 from algorithms.lup.refine import cross, refine_pose
 from algorithms.lup.result import Label, LupOptions, LupResult
@@ -59,47 +66,6 @@ def _rays(px: FloatArray, K: FloatArray) -> FloatArray:
 def _ropts(thr: float, o: LupOptions) -> RansacOptions:
     return RansacOptions(threshold=thr, confidence=o.ransac_confidence,
                          max_iterations=o.max_ransac_iterations)
-
-
-def _orient_axis(rays: FloatArray, centre: FloatArray, radius: float, u0: FloatArray) -> float:
-    # Tangency points X_i = (s_i . C) s_i; the cap's outward normals (X_i - C)/r lean towards +h.
-    X = (rays @ centre)[:, None] * rays
-    return float(np.mean((X - centre) @ u0) / radius)
-
-
-def _looks_end_on(P: FloatArray, tol_px: float) -> bool:
-    # A head seen along its axis has an (almost) elliptical outline and no cylinder lines.
-    if P.shape[0] < 6:
-        return False
-    (cx, cy), (w, h), ang = cv2.fitEllipseDirect(P.astype(np.float32))
-    if not (w > 0 and h > 0):
-        return False
-    c, s = np.cos(np.deg2rad(ang)), np.sin(np.deg2rad(ang))
-    d = P - [cx, cy]
-    q = np.c_[(d @ [c, s]) / (0.5 * w), (d @ [-s, c]) / (0.5 * h)]
-    err = (np.linalg.norm(q, axis=1) - 1.0) * 0.5 * min(w, h)
-    return bool(np.sqrt(np.mean(err**2)) < tol_px)
-
-
-def _cap_is_seen(cap_px: FloatArray, tip: FloatArray, axis: FloatArray, m1: FloatArray,
-                 m2: FloatArray, radius: float, K: FloatArray, coverage: float) -> bool:
-    # A real cap lies ahead of the lines' tangency points and spans the strip between them; a
-    # few stray points inside the strip can fit a far, spurious sphere but do neither.
-    t1, t2 = _project(tip + radius * m1, K), _project(tip + radius * m2, K)
-    ahead = _project(tip + 1e-3 * axis, K) - _project(tip, K)
-    across = t2 - t1
-    width = float(np.linalg.norm(across))
-    if width < 1e-9 or not np.all(np.isfinite(ahead)):
-        return False
-    front = np.minimum((cap_px - t1) @ ahead, (cap_px - t2) @ ahead) > -1.0 * np.linalg.norm(
-        ahead)
-    spread = np.ptp(cap_px @ (across / width))
-    return bool(np.mean(front) >= 0.8 and spread >= coverage * width)
-
-
-def _project(X: FloatArray, K: FloatArray) -> FloatArray:
-    x = K @ X
-    return x[:2] / x[2]
 
 
 def estimate_pose_from_contour(points: object, K: object, dist: object | None = None,
@@ -180,7 +146,7 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
     inside = [np.mean(hom[sets[b]] @ lines[a] < 0) for a, b in ((0, 1), (1, 0))]
     cosang = abs(float(lines[0][:2] @ lines[1][:2]))
     if min(inside) < 0.9 or cosang < np.cos(np.deg2rad(o.max_line_angle_deg)):
-        if _looks_end_on(P[valid], o.line_threshold_px):
+        if looks_end_on(P[valid], o.line_threshold_px):
             return _fail("end_on_view", P)
         return _fail("lines_inconsistent" if min(inside) < 0.9 else "lines_not_a_cylinder", P)
     m1, m2 = interpretation_normal(lines[0], K), interpretation_normal(lines[1], K)
@@ -198,6 +164,8 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
     rays = _rays(P, K)
     focal = float(np.sqrt(K[0, 0] * K[1, 1]))
 
+    line_px_mean = P[np.concatenate(sets)].mean(axis=0)
+
     # Line 9: RANSAC on Algorithm 1 with the LS refinement of Eq. 3.5.
     caps = []
     for _ in range(2 if back_hint_px is not None else 1):
@@ -208,7 +176,7 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
         if res is None or res.inliers.sum() < o.min_cap_inliers:
             break
         members = idx[res.inliers]
-        side = _orient_axis(rays[members], res.model, float(radius), u0)
+        side = end_side(P[members], line_px_mean, res.model, u0, K)
         caps.append((res.model, members, side))
         idx = idx[~res.inliers]
     if not caps:
@@ -217,8 +185,8 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
     back_set, back_centre = None, None
     if len(caps) == 2 and caps[1][2] * side < 0:
         hint = undistort_pixels(np.asarray(back_hint_px, np.float64).reshape(1, 2), K, d)[0]
-        d0 = np.linalg.norm(_project(caps[0][0], K) - hint)
-        d1 = np.linalg.norm(_project(caps[1][0], K) - hint)
+        d0 = np.linalg.norm(project(caps[0][0], K) - hint)
+        d1 = np.linalg.norm(project(caps[1][0], K) - hint)
         if d1 > d0:
             tip, cap_set, side = caps[1]
             back_set, back_centre = caps[0][1], caps[0][0]
@@ -228,13 +196,13 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
         # The tip must be the end away from the articulation: a lone cap next to the hint is the
         # back of the head with the tip out of view.
         hint = undistort_pixels(np.asarray(back_hint_px, np.float64).reshape(1, 2), K, d)[0]
-        mid = P[np.concatenate(sets)].mean(axis=0)
-        if np.linalg.norm(_project(tip, K) - hint) <= np.linalg.norm(mid - hint):
+        mid = line_px_mean
+        if np.linalg.norm(project(tip, K) - hint) <= np.linalg.norm(mid - hint):
             return _fail("cap_not_visible", P)
-    if abs(side) < 0.05:
+    if abs(side) < 0.5 * o.min_line_length_px:
         return _fail("end_on_view", P)
     axis_try = u0 if side > 0 else -u0
-    if not _cap_is_seen(P[cap_set], tip, axis_try, m1, m2, float(radius), K, o.min_cap_coverage):
+    if not cap_is_seen(P[cap_set], tip, axis_try, m1, m2, float(radius), K, o.min_cap_coverage):
         return _fail("cap_not_visible", P)
     # Line 10: the axis is parallel to both tangent planes, oriented towards the cap.
     axis = u0 if side > 0 else -u0
@@ -249,7 +217,7 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
         return _fail("cap_not_visible", P)
 
     if o.reclassify_rounds:
-        out = _reclassify(P, hom, rays, K, valid, (lines[0], lines[1]), mp_first, tip, axis,
+        out = reclassify(P, hom, rays, K, valid, (lines[0], lines[1]), mp_first, tip, axis,
                           back_centre, float(radius), focal, o)
         if out is not None:
             labels, tip, axis, m_plus, m_minus = out
@@ -269,73 +237,10 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
                      m_minus=m_minus, rms_px=ref.rms_px)
 
 
-def _reclassify(P: FloatArray, hom: FloatArray, rays: FloatArray, K: FloatArray,
-                free: NDArray[np.bool_], lines: tuple[FloatArray, FloatArray],
-                first_is_plus: bool, tip: FloatArray, axis: FloatArray,
-                back: FloatArray | None, radius: float, focal: float, o: LupOptions
-                ) -> tuple[NDArray[np.str_], FloatArray, FloatArray, FloatArray, FloatArray] | None:
-    """Split line and cap points at the lines' tangency points with the cap, then refit.
-
-    A line's consensus set also takes the cap points within the threshold of its tangency
-    point; those bias the line and starve the hemisphere. Each point near a line goes to the
-    cap when it lies beyond the projected tangency point tip + r m (towards the tip), else to
-    the line; the lines (TLS), the hemisphere (Eq. 3.5) and the axis are then refitted. With
-    the back sphere's centre `back` known, points behind its tangency points go to 'back'.
-    """
-    thr = max(o.line_threshold_px, o.cap_threshold_px)
-    l_plus, l_minus = (lines[0], lines[1]) if first_is_plus else (lines[1], lines[0])
-    keep_back = np.zeros(P.shape[0], bool)
-    for _ in range(o.reclassify_rounds):
-        m_plus, m_minus = interpretation_normal(l_plus, K), interpretation_normal(l_minus, K)
-        tip_px = _project(tip, K)
-        ahead = _project(tip + 1e-3 * axis, K) - tip_px
-        if np.linalg.norm(ahead) < 1e-9:
-            return None
-        res_p = np.abs(hom @ l_plus)
-        res_m = np.abs(hom @ l_minus)
-        res_c = np.abs(cap_residuals(rays, tip[None, :], radius)[0]) * focal
-        near_plus = res_p <= res_m
-        t_plus = _project(tip + radius * m_plus, K)
-        t_minus = _project(tip + radius * m_minus, K)
-        beyond = np.where(near_plus, (P - t_plus) @ ahead, (P - t_minus) @ ahead) > 0
-        if back is not None:
-            b_plus = _project(back + radius * m_plus, K)
-            b_minus = _project(back + radius * m_minus, K)
-            behind = np.where(near_plus, (P - b_plus) @ ahead, (P - b_minus) @ ahead) < 0
-            res_b = np.abs(cap_residuals(rays, back[None, :], radius)[0]) * focal
-            keep_back = free & behind & (res_b <= thr)
-        else:
-            behind = np.zeros(P.shape[0], bool)
-        cap = free & ~keep_back & beyond & (res_c <= thr)
-        lp = free & ~behind & ~beyond & near_plus & (res_p <= thr)
-        lm = free & ~behind & ~beyond & ~near_plus & (res_m <= thr)
-        if min(lp.sum(), lm.sum()) < o.min_line_inliers or cap.sum() < o.min_cap_inliers:
-            return None
-        new_p, new_m = fit_line_tls(P[lp]), fit_line_tls(P[lm])
-        if new_p is None or new_m is None:
-            return None
-        l_plus = new_p if new_p[:2] @ l_plus[:2] > 0 else -new_p
-        l_minus = new_m if new_m[:2] @ l_minus[:2] > 0 else -new_m
-        m_plus, m_minus = interpretation_normal(l_plus, K), interpretation_normal(l_minus, K)
-        new_tip = fit_hemisphere_npt(rays[cap], m_plus, m_minus, radius)
-        if new_tip is None:
-            return None
-        u0 = cross(m_plus, m_minus)
-        u0 = u0 / np.linalg.norm(u0)
-        tip, axis = new_tip, (u0 if u0 @ axis > 0 else -u0)
-    out = np.full(P.shape[0], Label.OUTLIER.value, dtype="<U7")
-    out[keep_back] = Label.BACK.value
-    out[lp] = Label.LINE_PLUS.value
-    out[lm] = Label.LINE_MINUS.value
-    out[cap] = Label.CAP.value
-    if float(m_plus @ cross(axis, tip)) < 0:  # the refit swapped sides; keep the convention
-        return None
-    return out, tip, axis, m_plus, m_minus
-
-
 def estimate_pose(mask: object, K: object, dist: object | None = None, radius: float = 0.005,
                   rng: np.random.Generator | None = None, options: LupOptions | None = None,
-                  back_hint_px: object | None = None) -> LupResult:
+                  back_hint_px: object | None = None, fov_mask: object | None = None
+                  ) -> LupResult:
     """LUP (Algorithm 2) from a probe-head mask.
 
     Args:
@@ -346,6 +251,8 @@ def estimate_pose(mask: object, K: object, dist: object | None = None, radius: f
         options: LupOptions.
         back_hint_px: optional (2,) pixel on the articulation side, see
             `estimate_pose_from_contour`.
+        fov_mask: optional (H, W) bool observed region (circular field of view); the mask's
+            edge along its boundary is truncation, not silhouette.
 
     Returns:
         LupResult; `contour` holds the undistorted contour points, border points 'outlier'.
@@ -356,7 +263,8 @@ def estimate_pose(mask: object, K: object, dist: object | None = None, radius: f
         return _fail(why)
     c = extract_contour(mask, mode=o.contour_mode, step=o.contour_step,
                         max_points=o.max_contour_points, min_area_px=o.min_mask_area_px,
-                        min_blob_area_px=o.min_blob_area_px)
+                        min_blob_area_px=o.min_blob_area_px,
+                        valid=None if fov_mask is None else np.asarray(fov_mask, bool))
     if c.reason is not None:
         return _fail(c.reason)
     return estimate_pose_from_contour(c.points, K_, dist, radius, rng, o, on_border=c.on_border,
@@ -381,4 +289,4 @@ def pose_from_lines_and_cap(m_plus: FloatArray, m_minus: FloatArray, cap_rays: F
         return None
     u0 = cross(m_plus, m_minus)
     u0 /= np.linalg.norm(u0)
-    return tip, (u0 if _orient_axis(cap_rays, tip, radius, u0) > 0 else -u0)
+    return tip, (u0 if orient_axis(cap_rays, tip, radius, u0) > 0 else -u0)

@@ -70,7 +70,7 @@ class RansacOptions:
     max_iterations: int = 2000
     min_iterations: int = 16
     batch_size: int = 64
-    refine_rounds: int = 2
+    refine_rounds: int = 1
 
     def __post_init__(self) -> None:
         if not (self.threshold > 0.0 and np.isfinite(self.threshold)):
@@ -161,11 +161,15 @@ def ransac(est: Estimator, options: RansacOptions,
             continue
         res = est.residuals(models)
         inl = res < thr
-        counts = inl.sum(axis=1)
-        score = counts - tie * np.minimum(res * res, thr2).sum(axis=1)
-        j = int(np.argmax(score))
-        if score[j] > best_score:
-            best_score, best_model, best_inl = float(score[j]), models[j], inl[j]
+        counts = np.count_nonzero(inl, axis=1)
+        top = np.flatnonzero(counts == counts.max())
+        # The MSAC cost only for the rows that tie on the consensus size: cheap.
+        rt = res[top]
+        score = counts[top] - tie * np.minimum(rt * rt, thr2).sum(axis=1)
+        jj = int(np.argmax(score))
+        j = int(top[jj])
+        if score[jj] > best_score:
+            best_score, best_model, best_inl = float(score[jj]), models[j], inl[j]
             needed = _needed(int(counts[j]) / n, k, options.confidence, options.max_iterations)
     if best_model is None or best_inl is None:
         return None

@@ -86,19 +86,34 @@ def silhouette_residuals(x: FloatArray, rays: FloatArray, kind: NDArray[np.int8]
         (N,) or (M, N) signed residuals, positive outside the predicted silhouette.
     """
     X = np.atleast_2d(x)
+    order = np.argsort(_RANK[kind + 1], kind="stable")
+    n1, n2 = int(np.count_nonzero(kind == 1)), int(np.count_nonzero(kind == -1))
+    out = np.empty((X.shape[0], rays.shape[0]))
+    out[:, order] = _residuals_sorted(X, rays[order], n1, n2, radius, frame)
+    return out[0] if np.ndim(x) == 1 else out
+
+
+# Sort key of kind (-1, 0, +1) -> (1, 2, 0): line+ first, then line-, then cap.
+_RANK = np.array([1, 2, 0])
+
+
+def _residuals_sorted(X: FloatArray, rays: FloatArray, n1: int, n2: int, radius: float,
+                      frame: tuple[FloatArray, FloatArray, FloatArray]) -> FloatArray:
+    # `silhouette_residuals` for rays sorted as [line+ (n1), line- (n2), cap]: slices, no
+    # fancy-index copies, which is most of the refinement's cost otherwise.
     tips = X[:, :3]
     axes = frame[0][None, :] - X[:, 3:4] * frame[2][None, :] + X[:, 4:5] * frame[1][None, :]
     axes = axes / np.sqrt((axes * axes).sum(1))[:, None]
     mp, mm, ok = tangent_planes_batch(tips, axes, radius)
     out = np.empty((X.shape[0], rays.shape[0]))
-    lp, lm, cp = kind == 1, kind == -1, kind == 0
-    out[:, lp] = mp @ rays[lp].T
-    out[:, lm] = mm @ rays[lm].T
+    k = n1 + n2
+    out[:, :n1] = mp @ rays[:n1].T
+    out[:, n1:k] = mm @ rays[n1:k].T
     if not ok.all():
-        out[np.ix_(~ok, lp | lm)] = _BIG
-    if cp.any():
-        out[:, cp] = cap_residuals(rays[cp], tips, radius)
-    return out[0] if np.ndim(x) == 1 else out
+        out[~ok, :k] = _BIG
+    if rays.shape[0] > k:
+        out[:, k:] = cap_residuals(rays[k:], tips, radius)
+    return out
 
 
 _STEPS = np.array([1e-7, 1e-7, 1e-7, 1e-6, 1e-6])
@@ -106,13 +121,18 @@ _PROBE = np.vstack([np.zeros(5), np.diag(_STEPS)])
 
 
 def _residuals_and_jacobian(x: FloatArray, args: tuple) -> tuple[FloatArray, FloatArray]:
-    # One batched evaluation at x and its five forward-difference neighbours.
-    R = silhouette_residuals(x[None, :] + _PROBE, *args)
+    # One batched evaluation at x and its five forward-difference neighbours; args are those
+    # of _residuals_sorted after X.
+    R = _residuals_sorted(x[None, :] + _PROBE, *args)
     return R[0], ((R[1:] - R[0][None, :]) / _STEPS[:, None]).T
 
 
-def _jacobian(x: FloatArray, r0: FloatArray, args: tuple) -> FloatArray:
-    return _residuals_and_jacobian(x, args)[1]
+def _sorted_args(rays: FloatArray, kind: NDArray[np.int8], radius: float,
+                 frame: tuple[FloatArray, FloatArray, FloatArray]
+                 ) -> tuple[tuple, NDArray[np.intp]]:
+    order = np.argsort(_RANK[kind + 1], kind="stable")
+    n1, n2 = int(np.count_nonzero(kind == 1)), int(np.count_nonzero(kind == -1))
+    return (rays[order], n1, n2, radius, frame), order
 
 
 def silhouette_jacobian(tip: FloatArray, axis: FloatArray, rays: FloatArray,
@@ -126,9 +146,10 @@ def silhouette_jacobian(tip: FloatArray, axis: FloatArray, rays: FloatArray,
     """
     axis = axis / np.linalg.norm(axis)
     m, v = axis_frame(tip, axis)
-    args = (rays, kind, radius, (axis, m, v))
-    x = np.r_[tip, 0.0, 0.0]
-    return _jacobian(x, silhouette_residuals(x, *args), args), m, v
+    args, order = _sorted_args(rays, kind, radius, (axis, m, v))
+    J = np.empty((rays.shape[0], 5))
+    J[order] = _residuals_and_jacobian(np.r_[tip, 0.0, 0.0], args)[1]
+    return J, m, v
 
 
 @dataclass(frozen=True, slots=True)
@@ -178,7 +199,8 @@ def refine_pose(rays: FloatArray, kind: NDArray[np.int8], tip0: FloatArray, axis
     """
     tip, axis = tip0.astype(np.float64).copy(), axis0 / np.linalg.norm(axis0)
     m, v = axis_frame(tip, axis)
-    args = (rays, kind, radius, (axis, m, v))
+    # The order of the residuals is irrelevant to the fit: sort once into contiguous blocks.
+    args, _ = _sorted_args(rays, kind, radius, (axis, m, v))
     x = np.r_[tip, 0.0, 0.0]
     r, J = _residuals_and_jacobian(x, args)
     w = _huber_weights(r * focal_px, huber_px)
@@ -203,14 +225,14 @@ def refine_pose(rays: FloatArray, kind: NDArray[np.int8], tip0: FloatArray, axis
                 lam = max(lam * 0.3, 1e-9)
                 break
             lam *= 10.0
-        if not improved or (np.abs(dx[:3]).max() < 1e-7 and np.abs(dx[3:]).max() < 1e-6):
+        if not improved or (np.abs(dx[:3]).max() < 1e-6 and np.abs(dx[3:]).max() < 1e-5):
             break
     tip = x[:3].copy()
     axis = perturb_axis(axis, m, v, x[3], x[4])
     if np.abs(x[3:]).max() > 1e-4:
         # Express the covariance in the frame of the final axis, not the starting one.
         m, v = axis_frame(tip, axis)
-        args = (rays, kind, radius, (axis, m, v))
+        args = (*args[:4], (axis, m, v))
         r, J = _residuals_and_jacobian(np.r_[tip, 0.0, 0.0], args)
         w = _huber_weights(r * focal_px, huber_px)
     dof = max(rays.shape[0] - 5, 1)

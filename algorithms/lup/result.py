@@ -78,7 +78,7 @@ class LupOptions:
     ransac_confidence: float = 0.999
     max_ransac_iterations: int = 1000
     refine: bool = True
-    refine_iterations: int = 10
+    refine_iterations: int = 6
     huber_px: float = 1.0
     seed: int = 0
 
@@ -103,8 +103,11 @@ class LupResult:
 
     Attributes:
         ok: whether a pose is given.
-        reason: '' when ok, else the failure case (e.g. 'empty_mask', 'several_blobs',
-            'end_on_view', 'lines_coincide', 'cap_not_visible', 'bad_intrinsics').
+        reason: '' when ok, else the failure case. Input: 'bad_intrinsics',
+            'bad_distortion', 'bad_radius', 'bad_points', 'bad_hint', 'too_few_points',
+            'bad_mask_shape'. Mask: 'empty_mask', 'mask_too_small', 'several_blobs'. Geometry:
+            'no_cylinder_lines', 'end_on_view', 'lines_coincide', 'lines_inconsistent',
+            'lines_not_a_cylinder', 'cap_not_visible', 'refinement_diverged'.
         tip: (3,) hemisphere centre in the cam frame, metres (NaN if not ok).
         axis: (3,) unit head axis, from the articulation towards the tip, cam frame.
         cov: (5, 5) covariance of [tip_x, tip_y, tip_z (m, cam frame), w_m, w_v (rad)], where

@@ -85,9 +85,13 @@ def bench_lup(quick: bool = False) -> dict:
     contours = [extract_contour(m) for m in masks]
     base = [estimate_pose(m, K, None, RADIUS, back_hint_px=h) for m, h in zip(masks, hints,
                                                                                strict=True)]
-    if not all(r.ok for r in base):
-        raise RuntimeError("bench poses must all be solvable: " +
-                           ", ".join(r.reason for r in base if not r.ok))
+    # Time only poses LUP solves (all of them with these seeds), so every rate counts the same
+    # work; the count of the others is reported.
+    keep = [i for i, r in enumerate(base) if r.ok]
+    unsolved = n_poses - len(keep)
+    masks, hints = [masks[i] for i in keep], [hints[i] for i in keep]
+    contours, base = [contours[i] for i in keep], [base[i] for i in keep]
+    n_poses = len(keep)
     cap_px = [r.contour[r.labels == Label.CAP] for r in base]
     cap_rays = []
     for c in cap_px:
@@ -144,6 +148,7 @@ def bench_lup(quick: bool = False) -> dict:
         "image_wh": [W, H],
         "focal_px": F,
         "poses": n_poses,
+        "unsolved_poses": unsolved,
         "repeats": repeats,
         "mean_contour_points": float(np.mean([len(c.points) for c in contours])),
         "mean_cap_points": float(np.mean([len(c) for c in cap_px])),

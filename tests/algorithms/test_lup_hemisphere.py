@@ -7,6 +7,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from lup_cases import K_HALF, LENGTH, RADIUS, visible_poses
 
+from algorithms.lup import pose_from_lines_and_cap
 from algorithms.lup.hemisphere import (
     cap_residuals,
     fit_hemisphere_2pt,
@@ -97,3 +98,14 @@ def test_mirror_pairs_are_degenerate():
     for i in (2, 10, 20):
         assert fit_hemisphere_2pt(s[i], s[49 - i], c.m_plus, c.m_minus, RADIUS) is None
     assert fit_hemisphere_2pt(s[2], s[30], c.m_plus, c.m_minus, RADIUS) is not None
+
+
+@settings(max_examples=25, deadline=None)
+@given(pose=visible_poses(), n=st.integers(2, 30))
+def test_lines_and_cap_give_tip_and_oriented_axis(pose, n):
+    tip, axis = pose
+    c = silhouette_contour(tip, axis, RADIUS, LENGTH, K_HALF, None, n_cap=32)
+    out = pose_from_lines_and_cap(c.m_plus, c.m_minus, _rays(c.cap[1:1 + n]), RADIUS)
+    assert out is not None
+    np.testing.assert_allclose(out[0], tip, atol=1e-9)
+    np.testing.assert_allclose(out[1], axis, atol=1e-9)

@@ -56,10 +56,14 @@ def test_back_cap_and_outliers_are_classified_with_a_back_hint(pose, seed):
     tip, axis = pose
     c = silhouette_contour(tip, axis, RADIUS, LENGTH, K_HALF, None, n_line=40, n_cap=40)
     rng = np.random.default_rng(seed)
-    junk = rng.uniform([0, 0], [W, H], size=(60, 2))
+    junk = rng.uniform([0, 0], [W, H], size=(80, 2))
     poly = c.outline.astype(np.float32).reshape(-1, 1, 2)
+    # Outliers, by construction: off the outline and off the lines' infinite extensions.
+    rays = np.c_[junk, np.ones(len(junk))] @ np.linalg.inv(K_HALF).T
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    off_lines = np.minimum(np.abs(rays @ c.m_plus), np.abs(rays @ c.m_minus)) * F > 5
     far = [abs(cv2.pointPolygonTest(poly, (float(x), float(y)), True)) > 5 for x, y in junk]
-    junk = junk[np.asarray(far)][:30]
+    junk = junk[np.asarray(far) & off_lines][:30]
     pts = np.r_[c.outline, junk]
     hint = project_points((tip - 1.2 * LENGTH * axis)[None], K_HALF)[0]
     res = estimate_pose_from_contour(pts, K_HALF, None, RADIUS, rng=rng, back_hint_px=hint)
@@ -127,6 +131,39 @@ def test_long_head_without_hint_uses_the_visible_cap():
     border = (u < 0.6) | (v < 0.6) | (u > W - 1.6) | (v > H - 1.6)
     assert border.sum() > 10  # the head leaves the image ...
     assert np.all(res.labels[border] == Label.OUTLIER)  # ... and truncation is no silhouette
+
+
+def test_circular_field_of_view_truncation_is_not_silhouette():
+    tip, axis = pose_from_params(560, 270, 0.1, np.pi, 0.0)
+    mask = silhouette_mask(tip, axis, RADIUS, 0.4, K_HALF, None, (W, H))
+    vv, uu = np.mgrid[0:H, 0:W]
+    fov = (uu - 479.5) ** 2 + (vv - 269.5) ** 2 < 300**2
+    res = estimate_pose(mask & fov, K_HALF, fov_mask=fov)
+    assert res.ok, res.reason
+    assert np.linalg.norm(res.tip - tip) < 5e-4 and _angle(res.axis, axis) < np.deg2rad(1)
+    near_edge = np.abs(np.hypot(*(res.contour - [479.5, 269.5]).T) - 300) < 1.5
+    assert near_edge.sum() > 5 and np.all(res.labels[near_edge] == Label.OUTLIER)
+
+
+@settings(max_examples=6, deadline=None)
+@given(pose=visible_poses(), seed=st.integers(0, 2**16))
+def test_soft_masks_with_subpixel_edges(pose, seed):
+    # An area-coverage mask (4x4 samples per pixel) lets SUBPIXEL find the 0.5 crossing.
+    # Sampling pixel (u, v) at (u + du, v + dv) is sampling camera K - (du, dv) at (u, v).
+    tip, axis = pose
+    soft = np.zeros((H, W))
+    for du in (np.arange(4) + 0.5) / 4 - 0.5:
+        for dv in (np.arange(4) + 0.5) / 4 - 0.5:
+            Ks = K_HALF.copy()
+            Ks[:2, 2] -= (du, dv)
+            soft += silhouette_mask(tip, axis, RADIUS, LENGTH, Ks, None, (W, H)) / 16.0
+    hint = project_points((tip - 1.2 * LENGTH * axis)[None], K_HALF)[0]
+    res = estimate_pose(soft, K_HALF, None, RADIUS, rng=np.random.default_rng(seed),
+                        options=LupOptions(contour_mode=ContourMode.SUBPIXEL), back_hint_px=hint)
+    assert res.ok, res.reason
+    bound, m, v = _quantisation_bound(res, tip, axis, delta_px=0.15)
+    err = np.r_[res.tip - tip, -(res.axis - axis) @ v, (res.axis - axis) @ m]
+    assert np.all(np.abs(err) <= bound + 1e-6), (err, bound)
 
 
 # --- degenerate input: ok=False with the case named, never an exception ---------------------
@@ -221,3 +258,28 @@ def test_random_masks_never_raise(seed):
     K = np.array([[150.0, 0, 80], [0, 150.0, 60], [0, 0, 1]])
     res = estimate_pose(mask, K, None, RADIUS, rng=rng)
     assert res.ok or res.reason
+
+
+def test_covariance_matches_the_monte_carlo_spread():
+    # Gaussian noise along the outline normals: the reported covariance (scaled by the observed
+    # residuals) must predict the spread of the estimates over trials.
+    tip, axis = pose_from_params(420, 250, 0.09, 0.7, 0.25)
+    c = silhouette_contour(tip, axis, RADIUS, LENGTH, K_HALF, None, n_line=60, n_cap=60)
+    pts = np.r_[c.line_plus, c.cap, c.line_minus]
+    tang = np.gradient(pts, axis=0)
+    nrm = np.c_[tang[:, 1], -tang[:, 0]] / np.linalg.norm(tang, axis=1, keepdims=True)
+    rng = np.random.default_rng(7)
+    m = np.cross(tip, axis)
+    m /= np.linalg.norm(m)
+    v = np.cross(axis, m)
+    est, covs = [], []
+    for _ in range(150):
+        noisy = pts + rng.normal(0, 0.5, size=len(pts))[:, None] * nrm
+        res = estimate_pose_from_contour(noisy, K_HALF, None, RADIUS, rng=rng)
+        assert res.ok, res.reason
+        est.append(np.r_[res.tip, -(res.axis - axis) @ v, (res.axis - axis) @ m])
+        covs.append(res.cov)
+    sd_mc = np.std(est, axis=0)
+    sd_pred = np.sqrt(np.diag(np.mean(covs, axis=0)))
+    np.testing.assert_array_less(sd_mc / sd_pred, 1.6)
+    np.testing.assert_array_less(0.6, sd_mc / sd_pred)

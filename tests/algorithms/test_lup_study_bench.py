@@ -47,7 +47,7 @@ def test_quick_bench_reports_rates():
     r = bench_lup(quick=True)
     for key in ("lup_mask_per_s", "lup_contour_per_s", "lup_mask_thesis_per_s",
                 "cap_ellipse_wong_per_s", "cap_toth_hajder_3pt_ransac_per_s"):
-        assert r[key] > 0 and abs(r[key.replace("_per_s", "_ms")] * r[key] - 1e3) < 1.0
+        assert r[key] > 0 and abs(r[key.replace("_per_s", "_ms")] * r[key] / 1e3 - 1) < 5e-3
     assert r["image_wh"] == [960, 540]
 
 

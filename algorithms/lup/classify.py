@@ -1,0 +1,153 @@
+# Classification of LUP's contour points beyond the consensus sets of Algorithm 2: the split
+# of line and cap points at the projected tangency points tip + r m+- (and back + r m+-), the
+# checks that a fitted cap is real (ahead of the tangency points, spanning the strip), and the
+# test for an end-on view (an elliptical outline).
+"""Contour-point classification and sanity checks of the LUP pipeline."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from algorithms.lup.hemisphere import cap_residuals, fit_hemisphere_npt
+from algorithms.lup.lines import fit_line_tls, interpretation_normal
+from algorithms.lup.refine import cross
+from algorithms.lup.result import Label, LupOptions
+
+__all__ = [
+    "cap_is_seen",
+    "end_side",
+    "looks_end_on",
+    "orient_axis",
+    "project",
+    "reclassify",
+]
+
+FloatArray = NDArray[np.float64]
+
+
+def orient_axis(rays: FloatArray, centre: FloatArray, radius: float, u0: FloatArray) -> float:
+    """Mean of n_i . u0 over cap rays (N, 3), n_i the sphere normal at ray i's tangency point:
+    > 0 when the cap lies on the +u0 end of the cylinder (cam frame, centre in metres)."""
+    # Tangency points X_i = (s_i . C) s_i; the cap's outward normals (X_i - C)/r lean towards +h.
+    X = (rays @ centre)[:, None] * rays
+    return float(np.mean((X - centre) @ u0) / radius)
+
+
+def end_side(cap_px: FloatArray, line_px_mean: FloatArray, centre: FloatArray, u0: FloatArray,
+             K: FloatArray) -> float:
+    """Signed image distance (px) from the lines' centroid to the cap's centroid along the image
+    of +u0 at the cap centre: > 0 when the cap is the +u0 end of the cylinder.
+
+    Robust where `orient_axis` is not: it needs no 3D tangency points, only which end of the
+    strip the cap's pixels lie at.
+    """
+    ahead = project(centre + 1e-3 * u0, K) - project(centre, K)
+    nrm = float(np.hypot(*ahead))
+    if not nrm > 0:
+        return 0.0
+    return float((cap_px.mean(axis=0) - line_px_mean) @ ahead / nrm)
+
+
+def looks_end_on(P: FloatArray, tol_px: float) -> bool:
+    """Whether (N, 2) pixels lie within tol_px RMS of one ellipse (Fitzgibbon fit)."""
+    # A head seen along its axis has an (almost) elliptical outline and no cylinder lines.
+    if P.shape[0] < 6:
+        return False
+    (cx, cy), (w, h), ang = cv2.fitEllipseDirect(P.astype(np.float32))
+    if not (w > 0 and h > 0):
+        return False
+    c, s = np.cos(np.deg2rad(ang)), np.sin(np.deg2rad(ang))
+    d = P - [cx, cy]
+    q = np.c_[(d @ [c, s]) / (0.5 * w), (d @ [-s, c]) / (0.5 * h)]
+    err = (np.linalg.norm(q, axis=1) - 1.0) * 0.5 * min(w, h)
+    return bool(np.sqrt(np.mean(err**2)) < tol_px)
+
+
+def cap_is_seen(cap_px: FloatArray, tip: FloatArray, axis: FloatArray, m1: FloatArray,
+                 m2: FloatArray, radius: float, K: FloatArray, coverage: float) -> bool:
+    """Whether (N, 2) cap inlier pixels (undistorted) look like the visible cap of the head
+    (tip (3,) m, axis (3,), plane normals m1, m2 (3,), cam frame)."""
+    # A real cap lies ahead of the lines' tangency points and spans the strip between them; a
+    # few stray points inside the strip can fit a far, spurious sphere but do neither.
+    t1, t2 = project(tip + radius * m1, K), project(tip + radius * m2, K)
+    ahead = project(tip + 1e-3 * axis, K) - project(tip, K)
+    across = t2 - t1
+    width = float(np.linalg.norm(across))
+    if width < 1e-9 or not np.all(np.isfinite(ahead)):
+        return False
+    front = np.minimum((cap_px - t1) @ ahead, (cap_px - t2) @ ahead) > -1.0 * np.linalg.norm(
+        ahead)
+    spread = np.ptp(cap_px @ (across / width))
+    return bool(np.mean(front) >= 0.8 and spread >= coverage * width)
+
+
+def project(X: FloatArray, K: FloatArray) -> FloatArray:
+    """Pinhole image (2,) of a point X (3,) of the cam frame."""
+    x = K @ X
+    return x[:2] / x[2]
+
+
+def reclassify(P: FloatArray, hom: FloatArray, rays: FloatArray, K: FloatArray,
+                free: NDArray[np.bool_], lines: tuple[FloatArray, FloatArray],
+                first_is_plus: bool, tip: FloatArray, axis: FloatArray,
+                back: FloatArray | None, radius: float, focal: float, o: LupOptions
+                ) -> tuple[NDArray[np.str_], FloatArray, FloatArray, FloatArray, FloatArray] | None:
+    """Split line and cap points at the lines' tangency points with the cap, then refit.
+
+    A line's consensus set also takes the cap points within the threshold of its tangency
+    point; those bias the line and starve the hemisphere. Each point near a line goes to the
+    cap when it lies beyond the projected tangency point tip + r m (towards the tip), else to
+    the line; the lines (TLS), the hemisphere (Eq. 3.5) and the axis are then refitted. With
+    the back sphere's centre `back` known, points behind its tangency points go to 'back'.
+    """
+    thr = max(o.line_threshold_px, o.cap_threshold_px)
+    l_plus, l_minus = (lines[0], lines[1]) if first_is_plus else (lines[1], lines[0])
+    keep_back = np.zeros(P.shape[0], bool)
+    for _ in range(o.reclassify_rounds):
+        m_plus, m_minus = interpretation_normal(l_plus, K), interpretation_normal(l_minus, K)
+        tip_px = project(tip, K)
+        ahead = project(tip + 1e-3 * axis, K) - tip_px
+        if np.linalg.norm(ahead) < 1e-9:
+            return None
+        res_p = np.abs(hom @ l_plus)
+        res_m = np.abs(hom @ l_minus)
+        res_c = np.abs(cap_residuals(rays, tip[None, :], radius)[0]) * focal
+        near_plus = res_p <= res_m
+        t_plus = project(tip + radius * m_plus, K)
+        t_minus = project(tip + radius * m_minus, K)
+        beyond = np.where(near_plus, (P - t_plus) @ ahead, (P - t_minus) @ ahead) > 0
+        if back is not None:
+            b_plus = project(back + radius * m_plus, K)
+            b_minus = project(back + radius * m_minus, K)
+            behind = np.where(near_plus, (P - b_plus) @ ahead, (P - b_minus) @ ahead) < 0
+            res_b = np.abs(cap_residuals(rays, back[None, :], radius)[0]) * focal
+            keep_back = free & behind & (res_b <= thr)
+        else:
+            behind = np.zeros(P.shape[0], bool)
+        cap = free & ~keep_back & beyond & (res_c <= thr)
+        lp = free & ~behind & ~beyond & near_plus & (res_p <= thr)
+        lm = free & ~behind & ~beyond & ~near_plus & (res_m <= thr)
+        if min(lp.sum(), lm.sum()) < o.min_line_inliers or cap.sum() < o.min_cap_inliers:
+            return None
+        new_p, new_m = fit_line_tls(P[lp]), fit_line_tls(P[lm])
+        if new_p is None or new_m is None:
+            return None
+        l_plus = new_p if new_p[:2] @ l_plus[:2] > 0 else -new_p
+        l_minus = new_m if new_m[:2] @ l_minus[:2] > 0 else -new_m
+        m_plus, m_minus = interpretation_normal(l_plus, K), interpretation_normal(l_minus, K)
+        new_tip = fit_hemisphere_npt(rays[cap], m_plus, m_minus, radius)
+        if new_tip is None:
+            return None
+        u0 = cross(m_plus, m_minus)
+        u0 = u0 / np.linalg.norm(u0)
+        tip, axis = new_tip, (u0 if u0 @ axis > 0 else -u0)
+    out = np.full(P.shape[0], Label.OUTLIER.value, dtype="<U7")
+    out[keep_back] = Label.BACK.value
+    out[lp] = Label.LINE_PLUS.value
+    out[lm] = Label.LINE_MINUS.value
+    out[cap] = Label.CAP.value
+    if float(m_plus @ cross(axis, tip)) < 0:  # the refit swapped sides; keep the convention
+        return None
+    return out, tip, axis, m_plus, m_minus
