@@ -252,6 +252,12 @@ class Twin:
             d.qfrc_applied[:] = self._deformation_force
             mujoco.mj_step(m, d)
             self._check_stable()
+        # mj_step leaves body, camera and flex-vertex positions at the start of its last
+        # step while qpos is at its end; recompute them so that every GT accessor and the
+        # renderer describe one state (about 1 ms).
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_camlight(m, d)
+        mujoco.mj_flex(m, d)
 
     def _check_stable(self) -> None:
         d, cfg = self.data, self.config

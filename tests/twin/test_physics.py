@@ -135,3 +135,16 @@ def test_a_generated_patient_builds_steps_and_renders(tmp_path, monkeypatch):
         frame = r.render()
     assert frame.mask_head.any() and np.isfinite(frame.depth).any()
     assert any(tmp_path.iterdir())  # the tet mesh was cached
+
+
+def test_gt_accessors_describe_one_state_after_stepping(fresh):
+    """Poses, levers and liver nodes all belong to the state qpos describes."""
+    import mujoco
+
+    fresh.set_probe(PRESS)
+    fresh.step(7)
+    head, nodes, levers = fresh.T_world_head(), fresh.liver_nodes_world(), fresh.levers()
+    mujoco.mj_forward(fresh.model, fresh.data)  # positions recomputed from qpos alone
+    np.testing.assert_allclose(fresh.T_world_head(), head, atol=1e-12)
+    np.testing.assert_allclose(fresh.liver_nodes_world(), nodes, atol=1e-12)
+    np.testing.assert_allclose(fresh.levers(), levers, atol=0)

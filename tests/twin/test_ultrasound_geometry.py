@@ -100,8 +100,8 @@ def test_section_mask_is_exact_at_pixel_centres(seed: int, offset: float) -> Non
     np.testing.assert_array_equal(mask[clear], (sd < 0)[clear])
     # The exact contours enclose the same area as the mask, to the grid's resolution.
     loops = section_contours(pts, mesh.faces)
-    area = sum(0.5 * abs(np.dot(c[:, 0], np.roll(c[:, 1], 1)) - np.dot(c[:, 1], np.roll(c[:, 0], 1)))
-               for c in loops)
+    area = sum(0.5 * abs(np.dot(c[:, 0], np.roll(c[:, 1], 1))
+                         - np.dot(c[:, 1], np.roll(c[:, 0], 1))) for c in loops)
     inside_image = all(np.all((c >= 0) & (c <= np.array(shape[::-1]) - 1)) for c in loops)
     if mask.sum() > 200 and inside_image:
         assert mask.sum() == pytest.approx(area, rel=0.1)

@@ -49,7 +49,7 @@ class TumourEchogenicity(Enum):
 _TUMOUR_ECHO = {
     TumourEchogenicity.HYPOECHOIC: (0.45, 0.8),
     TumourEchogenicity.ISOECHOIC: (1.0, 0.6),
-    TumourEchogenicity.HYPERECHOIC: (2.2, 3.0),
+    TumourEchogenicity.HYPERECHOIC: (2.5, 1.1),
 }  # (scatterer amplitude relative to parenchyma, attenuation dB/cm/MHz)
 
 

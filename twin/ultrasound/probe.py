@@ -99,7 +99,7 @@ class UltrasoundProbe:
 
     def __init__(self, twin: Twin, geometry: UltrasoundGeometry | None = None,
                  tissue: TissueModel | None = None, seed: int | np.random.Generator = 0,
-                 tumour_scale: float | Sequence[float] = 1.0, stride: int = 2) -> None:
+                 tumour_scale: float | Sequence[float] = 1.0, stride: int = 4) -> None:
         self.twin = twin
         self.geometry = g = geometry or UltrasoundGeometry()
         self.tissue = tissue or TissueModel()
@@ -108,9 +108,11 @@ class UltrasoundProbe:
             raise ValueError(f"stride must be an integer >= 1, got {stride}")
         self.stride = stride
         n_t = len(twin.patient.tumours)
-        scales = np.broadcast_to(np.asarray(tumour_scale, float), (n_t,)) if n_t else np.zeros(0)
-        if len(np.atleast_1d(tumour_scale)) not in (1, n_t):
-            raise ValueError(f"tumour_scale: one factor or {n_t} (one per tumour)")
+        given = np.atleast_1d(np.asarray(tumour_scale, float))
+        if given.ndim != 1 or len(given) not in (1, n_t):
+            raise ValueError(f"tumour_scale: one factor or {n_t} (one per tumour), "
+                             f"got {tumour_scale}")
+        scales = np.broadcast_to(given, (n_t,))
         if np.any(~np.isfinite(scales)) or np.any(scales <= 0):
             raise ValueError(f"tumour_scale must be > 0, got {tumour_scale}")
         self.tumour_scale = scales.copy()
