@@ -1,10 +1,11 @@
 """`lustwin demo`: the flagship closed-loop scenario on the default patient.
 
-The probe sweeps the liver under force control, the laparoscope renders, LUP
-estimates the probe-head pose from each frame's head mask, and the run writes
-an MP4 (overlay beside the depth view), error plots against GT and a Markdown
-report. Stages that later issues add (virtual ultrasound, 6-DoF tracking,
-registration) join this loop as they land.
+The probe sweeps the liver under force control, the laparoscope and the
+virtual ultrasound render, LUP estimates the probe-head pose from each frame's
+head mask, and the run writes an MP4 (laparoscope overlay beside the B-mode
+slice), error plots against GT and a Markdown report. Stages that later issues
+add (6-DoF tracking, the AR plane overlay, registration) join this loop as they
+land.
 """
 
 from __future__ import annotations
@@ -27,9 +28,10 @@ from algorithms.metrics import pose_errors  # noqa: E402
 from scenarios.policies import ContactSweep  # noqa: E402
 from twin.camera import CameraIntrinsics  # noqa: E402
 from twin.config import DeformationPreset, SceneConfig  # noqa: E402
-from twin.gt import ground_truth  # noqa: E402
+from twin.gt import ground_truth, ultrasound_ground_truth  # noqa: E402
 from twin.render import LaparoscopeRenderer  # noqa: E402
 from twin.sim import Twin  # noqa: E402
+from twin.ultrasound import UltrasoundFrame, UltrasoundProbe  # noqa: E402
 
 _ERROR_NAMES = ("out_of_plane", "in_plane_lateral", "in_plane_depth", "in_plane_rot",
                 "out_of_plane_rot")
@@ -45,10 +47,25 @@ def _draw_axis(img: np.ndarray, intr: CameraIntrinsics, tip: np.ndarray, axis: n
     cv2.circle(img, p0, 3 + thickness, colour, thickness, cv2.LINE_AA)
 
 
-def _compose(frame, gt: dict, est, intr: CameraIntrinsics, head_length: float,
-             t: float) -> np.ndarray:
+def _ultrasound_panel(us: UltrasoundFrame, height: int) -> np.ndarray:
+    """The B-mode slice with its exact tumour contours (yellow), scaled to `height` rows
+    with square millimetres."""
+    rgb = cv2.cvtColor(us.bmode, cv2.COLOR_GRAY2RGB)
+    for c in us.tumour_contours:
+        cv2.polylines(rgb, [np.round(c).astype(np.int32)], True, (255, 220, 0), 1, cv2.LINE_AA)
+    h, w = us.bmode.shape
+    width = max(1, round(height * (w * us.scale[0]) / (h * us.scale[1])))
+    panel = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+    state = f"US {'coupled' if us.coupled else 'not coupled'} {us.coupled_fraction:.0%}"
+    cv2.putText(panel, state, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1,
+                cv2.LINE_AA)
+    return panel
+
+
+def _compose(frame, us: UltrasoundFrame, gt: dict, est, intr: CameraIntrinsics,
+             head_length: float, t: float) -> np.ndarray:
     """Left: laparoscope with GT (blue) and LUP (green) head axes and GT tumour outlines.
-    Right: metric depth with the probe masks."""
+    Middle: the B-mode slice. Right: metric depth with the probe masks."""
     left = frame.rgb.copy()
     for tum in gt["tumours_cam"]:
         uv = intr.project(tum).astype(np.float32)
@@ -64,7 +81,7 @@ def _compose(frame, gt: dict, est, intr: CameraIntrinsics, head_length: float,
     right = cv2.applyColorMap(255 - d8, cv2.COLORMAP_VIRIDIS)[..., ::-1].copy()
     right[frame.mask_head] = (0, 255, 0)
     right[frame.mask_shaft] = (255, 0, 255)
-    canvas = np.concatenate([left, right], axis=1)
+    canvas = np.concatenate([left, _ultrasound_panel(us, left.shape[0]), right], axis=1)
     label = f"t={t:5.2f}s  force={gt['contact_force']:.2f}N  LUP: {'ok' if est.ok else est.reason}"
     cv2.putText(canvas, label, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
                 cv2.LINE_AA)
@@ -112,6 +129,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0) -> Path:
     twin = Twin(config=cfg, seed=seed)
     build_s = time.perf_counter() - t0
     policy = ContactSweep(twin)
+    ultrasound = UltrasoundProbe(twin, seed=seed)
     rng = np.random.default_rng(seed)
     frame_dt = 0.05
     steps = round(frame_dt / cfg.timestep)
@@ -127,7 +145,8 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0) -> Path:
             sim_s += time.perf_counter() - tic
             tic = time.perf_counter()
             frame = renderer.render()
-            gt = ground_truth(twin, frame)
+            us = ultrasound.frame()
+            gt = ground_truth(twin, frame) | ultrasound_ground_truth(us)
             render_s += time.perf_counter() - tic
             tic = time.perf_counter()
             # The shaft tells LUP which end of the head is the articulation (a capsule
@@ -139,12 +158,13 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0) -> Path:
             lup_s += time.perf_counter() - tic
             T = gt["T_cam_head"]
             row = {"time": twin.time, "force": gt["contact_force"], "contact": gt["contact"],
+                   "coupled": gt["coupled"], "tumour_in_slice": bool(us.tumour_mask.any()),
                    "ok": est.ok, "reason": "" if est.ok else est.reason}
             if est.ok:
                 e = pose_errors(est.tip, est.axis, T[:3, 3], T[:3, 2])
                 row.update({k: float(getattr(e, k)) for k in _ERROR_NAMES})
             rows.append(row)
-            video.append(_compose(frame, gt, est, intr, cfg.probe.head_length, twin.time))
+            video.append(_compose(frame, us, gt, est, intr, cfg.probe.head_length, twin.time))
 
     imageio.mimwrite(out / "demo.mp4", video, fps=round(1 / frame_dt), macro_block_size=1)
     imageio.imwrite(out / "frame.png", video[len(video) // 2])
@@ -175,6 +195,8 @@ def _summary(rows, errors, build_s, sim_s, render_s, lup_s, n_steps, dt, intr) -
         "lup_success_rate": float(ok.mean()),
         "lup_failure_reasons": reasons,
         "contact_fraction": float(np.mean([r["contact"] for r in rows])),
+        "coupled_fraction": float(np.mean([r["coupled"] for r in rows])),
+        "tumour_in_slice_fraction": float(np.mean([r["tumour_in_slice"] for r in rows])),
         "mean_force_N": float(np.mean([r["force"] for r in rows])),
         "errors": stats,
         "build_s": round(build_s, 2),
@@ -196,7 +218,8 @@ def _report(s: dict, quick: bool) -> str:
         "![frame](frame.png)",
         "",
         "Left: laparoscope image with the GT head axis (blue), the LUP estimate (green) "
-        "and the GT tumour outlines (yellow). Right: metric depth, head (green) and shaft "
+        "and the GT tumour outlines (yellow). Middle: the virtual B-mode slice with the "
+        "exact tumour contours (yellow). Right: metric depth, head (green) and shaft "
         "(magenta) masks. Video: `demo.mp4`.",
         "",
         "## LUP errors against GT (Sec. 2.4.1 frames)",
@@ -219,14 +242,15 @@ def _report(s: dict, quick: bool) -> str:
         "## Run",
         "",
         f"- probe in contact in {s['contact_fraction']:.0%} of frames, mean force "
-        f"{s['mean_force_N']:.2f} N",
+        f"{s['mean_force_N']:.2f} N; transducer coupled in {s['coupled_fraction']:.0%}, a "
+        f"tumour in the slice in {s['tumour_in_slice_fraction']:.0%}",
         f"- scene build {s['build_s']} s; physics real-time factor {s['sim_real_time_factor']}; "
-        f"rendering {s['render_fps']} frames/s (RGB, masks, depth); LUP "
+        f"rendering {s['render_fps']} frames/s (laparoscope RGB, masks, depth and the "
+        f"ultrasound slice); LUP "
         f"{s['lup_ms_per_frame']} ms/frame",
         "",
-        "Not in this demo yet: the virtual ultrasound slice, 6-DoF tracking and the AR "
-        "overlay of the imaging plane, and the registration (they join as their issues "
-        "land).",
+        "Not in this demo yet: 6-DoF tracking, the AR overlay of the imaging plane and the "
+        "registration (they join as their issues land).",
         "",
     ]
     return "\n".join(lines)

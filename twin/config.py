@@ -104,6 +104,9 @@ class SceneConfig:
     laparoscope_trocar: Trocar = Trocar(position=(0.0, 0.17, 0.30), target=(0.02, 0.0, 0.12))
     probe_trocar: Trocar = Trocar(position=(0.17, 0.10, 0.28), target=(0.0, 0.0, 0.14))
     fov_mask_radius: float | None = None
+    # Tumour evolution (thesis 5.4.2, patient P4): intraoperative / preop tumour size about
+    # each tumour's centroid, one factor for all tumours or one per tumour.
+    tumour_scale: float | tuple[float, ...] = 1.0
     tet_nodes: int = 1600
     max_speed: float = 5.0
 
@@ -114,6 +117,10 @@ class SceneConfig:
             raise ValueError("solver_iterations must be >= 1")
         if self.fov_mask_radius is not None and not 0 < self.fov_mask_radius <= 1.5:
             raise ValueError("fov_mask_radius is a fraction of the half diagonal in (0, 1.5]")
+        scales = np.atleast_1d(np.asarray(self.tumour_scale, dtype=float))
+        if scales.ndim != 1 or not np.all(np.isfinite(scales)) or np.any(scales <= 0):
+            raise ValueError(f"tumour_scale must be > 0 (one or one per tumour), "
+                             f"got {self.tumour_scale}")
         if self.deformation_strength < 0:
             raise ValueError("deformation_strength must be >= 0")
         if not isinstance(self.deformation, DeformationPreset):

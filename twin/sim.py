@@ -13,7 +13,14 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from twin.anatomy import Patient, default_patient, embed, pinned_nodes, tetrahedralize
+from twin.anatomy import (
+    Patient,
+    SurfaceMesh,
+    default_patient,
+    embed,
+    pinned_nodes,
+    tetrahedralize,
+)
 from twin.camera import make_canvas
 from twin.config import DeformationPreset, SceneConfig, Trocar
 from twin.mjcf import PROBE_JOINTS, PROBE_RANGES, build_mjcf, trocar_frame
@@ -122,7 +129,8 @@ class Twin:
         self.pinned = np.asarray(pinned_nodes(vol, self.patient), dtype=np.int64)
         nodes_world = apply_T(T_wp, vol.nodes)
         self._surface_embedding = embed(self.patient.liver.vertices, vol)
-        self._tumour_embeddings = [embed(t.vertices, vol) for t in self.patient.tumours]
+        self.tumours_intraop = _evolved_tumours(self.patient, cfg.tumour_scale)
+        self._tumour_embeddings = [embed(t.vertices, vol) for t in self.tumours_intraop]
         self._vessel_embeddings = [embed(v.mesh.vertices, vol) for v in self.patient.vessels]
         tet_vol = _tet_volumes(vol.nodes, vol.tets)
         liver_mass = float(tet_vol.sum() * cfg.material.density)
@@ -346,7 +354,9 @@ class Twin:
         return self._surface_embedding.apply(self.liver_nodes_world(), self.volume.tets)
 
     def tumours_world(self) -> list[np.ndarray]:
-        """Deformed tumour surface vertices in world, one (M, 3) array per tumour."""
+        """Deformed intraoperative tumour vertices in world, one (M, 3) array per tumour
+        (faces: `tumours_intraop[i].faces`; they differ from the preop tumours when
+        `SceneConfig.tumour_scale` != 1)."""
         nodes = self.liver_nodes_world()
         return [e.apply(nodes, self.volume.tets) for e in self._tumour_embeddings]
 
@@ -354,6 +364,20 @@ class Twin:
         """Deformed vessel surface vertices in world, one array per vessel."""
         nodes = self.liver_nodes_world()
         return [e.apply(nodes, self.volume.tets) for e in self._vessel_embeddings]
+
+
+def _evolved_tumours(patient: Patient, tumour_scale: float | tuple[float, ...]
+                     ) -> tuple[SurfaceMesh, ...]:
+    """The intraoperative tumours (preop frame): each scaled about its centroid."""
+    n = len(patient.tumours)
+    given = np.atleast_1d(np.asarray(tumour_scale, dtype=float))
+    if len(given) not in (1, n):
+        raise ValueError(f"tumour_scale: one factor or {n} (one per tumour), got {tumour_scale}")
+    out = []
+    for m, s in zip(patient.tumours, np.broadcast_to(given, (n,)), strict=True):
+        c = m.centroid()
+        out.append(m if s == 1.0 else SurfaceMesh(c + s * (m.vertices - c), m.faces))
+    return tuple(out)
 
 
 def _tet_volumes(nodes: np.ndarray, tets: np.ndarray) -> np.ndarray:

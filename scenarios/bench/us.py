@@ -76,7 +76,7 @@ def save_gallery(path: str | Path = "docs/us_gallery.png") -> Path:
     g = UltrasoundProbe(twin).geometry
     probe = UltrasoundProbe(twin, seed=3)
     panels = [(probe.frame().bmode, probe.frame().labels, "vessel, pressed")]
-    c = probe.tumours_world()[1].mean(axis=0)
+    c = probe.twin.tumours_world()[1].mean(axis=0)
     # A plane through a tumour, v (into tissue) towards world -z, like the probe above it.
     R = Rotation.from_euler("x", 180, degrees=True).as_matrix()
     T = make_T(R, c - R @ np.array([128 * g.scale[0], 140 * g.scale[1], 0.0]))

@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from scenarios.policies import ContactSweep
 from twin.anatomy import SurfaceMesh, VolumeMesh, embed, signed_distance
+from twin.config import SceneConfig
 from twin.gt import ultrasound_ground_truth
 from twin.sim import Twin
 from twin.transforms import apply_T, make_T
@@ -24,7 +25,8 @@ from twin.ultrasound import (
 
 
 def _sweep(twin: Twin, steps: int) -> None:
-    policy = ContactSweep(twin)
+    # A loop over the right lobe that crosses a hepatic vein (not the demo's tumour loop).
+    policy = ContactSweep(twin, centre_xz=(0.025, -0.015), radii_xz=(0.025, 0.015))
     for _ in range(steps):
         twin.set_probe(policy(twin.time, twin.contact()[1], twin.config.timestep))
         twin.step(1)
@@ -95,8 +97,8 @@ def test_random_planes_label_the_deformed_tumours_exactly(
 ) -> None:
     rng = np.random.default_rng(seed)
     g = probe.geometry
-    verts = probe.tumours_world()[which]
-    faces = probe.tumour_meshes()[which].faces
+    verts = probe.twin.tumours_world()[which]
+    faces = probe.twin.tumours_intraop[which].faces
     mesh = SurfaceMesh(verts, faces)
     radius = np.linalg.norm(verts - verts.mean(axis=0), axis=1).min()
     R = Rotation.random(random_state=seed).as_matrix()
@@ -150,18 +152,24 @@ def test_a_plane_that_misses_the_liver_is_empty_and_uncoupled(probe: UltrasoundP
 
 def test_tumour_evolution_scales_the_imaged_tumour(probe: UltrasoundProbe) -> None:
     twin, g = probe.twin, probe.geometry
-    grown = UltrasoundProbe(twin, g, tumour_scale=1.25)
-    c = probe.tumours_world()[2].mean(axis=0)  # the smallest (14 mm): fits in the image
+    grown_twin = Twin(config=SceneConfig(tumour_scale=1.25))
+    grown = UltrasoundProbe(grown_twin, g)
+    c = twin.tumours_world()[2].mean(axis=0)  # the smallest (14 mm): fits in the image
     T = _plane_through(c, Rotation.from_euler("xyz", [0.3, -0.2, 0.5]).as_matrix(), g,
                        (128, 192), 0.0)
     a0 = (probe.slice(T).tumour_ids == 2).sum()
     a1 = (grown.slice(T).tumour_ids == 2).sum()
     # Scaling about the preop centroid: the section through it grows by ~1.25^2.
     assert a1 / a0 == pytest.approx(1.25**2, rel=0.08)
-    assert len(grown.tumours_world()) == len(probe.tumours_world())
-    for bad in (0.0, -1.0, [1.0, 2.0], float("nan")):
+    # The GT tumours are the evolved ones; the preop model keeps its size.
+    for pre, intra in zip(grown_twin.patient.tumours, grown_twin.tumours_intraop, strict=True):
+        ratio = np.ptp(intra.vertices, axis=0) / np.ptp(pre.vertices, axis=0)
+        np.testing.assert_allclose(ratio, 1.25, rtol=1e-9)
+    for bad in (0.0, -1.0, float("nan")):
         with pytest.raises(ValueError, match="tumour_scale"):
-            UltrasoundProbe(twin, g, tumour_scale=bad)
+            SceneConfig(tumour_scale=bad)
+    with pytest.raises(ValueError, match="tumour_scale"):
+        Twin(config=SceneConfig(tumour_scale=(1.0, 2.0)))
 
 
 def test_probe_refuses_an_image_it_cannot_make(probe: UltrasoundProbe) -> None:
@@ -208,7 +216,7 @@ def test_pressing_changes_the_slice_consistently_with_the_deformed_mesh(
 @pytest.mark.parametrize("appearance", list(TumourEchogenicity))
 def test_tumour_appearance_and_shadowing(probe: UltrasoundProbe, appearance) -> None:
     twin, g = probe.twin, probe.geometry
-    c = probe.tumours_world()[0].mean(axis=0)
+    c = probe.twin.tumours_world()[0].mean(axis=0)
     # A probe-like plane through the tumour: v (into tissue) towards -z of the world.
     R = Rotation.from_euler("x", 180, degrees=True).as_matrix()
     T = _plane_through(c, R, g, (128, 150), 0.0)

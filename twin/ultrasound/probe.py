@@ -13,13 +13,11 @@ that registration is given; `tumours_world()` returns these imaged tumours.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from twin.anatomy import SurfaceMesh, embed
 from twin.sim import Twin
 from twin.transforms import apply_T, inv_T
 from twin.ultrasound.bmode import BModeSynthesizer, TissueModel
@@ -91,15 +89,13 @@ class UltrasoundProbe:
         geometry: image geometry (ValueError if the probe cannot make it).
         tissue: the B-mode model.
         seed: speckle seed or generator (the scatterer field is fixed by it).
-        tumour_scale: intraoperative / preop tumour size, about each tumour's
-            centroid; one factor for all tumours or one per tumour.
         stride: sub-sampling of the exact preop coordinates that anchor the speckle
             (bilinear in between); labels are always exact at full resolution.
     """
 
     def __init__(self, twin: Twin, geometry: UltrasoundGeometry | None = None,
                  tissue: TissueModel | None = None, seed: int | np.random.Generator = 0,
-                 tumour_scale: float | Sequence[float] = 1.0, stride: int = 4) -> None:
+                 stride: int = 4) -> None:
         self.twin = twin
         self.geometry = g = geometry or UltrasoundGeometry()
         self.tissue = tissue or TissueModel()
@@ -107,24 +103,9 @@ class UltrasoundProbe:
         if not isinstance(stride, int) or stride < 1:
             raise ValueError(f"stride must be an integer >= 1, got {stride}")
         self.stride = stride
-        n_t = len(twin.patient.tumours)
-        given = np.atleast_1d(np.asarray(tumour_scale, float))
-        if given.ndim != 1 or len(given) not in (1, n_t):
-            raise ValueError(f"tumour_scale: one factor or {n_t} (one per tumour), "
-                             f"got {tumour_scale}")
-        scales = np.broadcast_to(given, (n_t,))
-        if np.any(~np.isfinite(scales)) or np.any(scales <= 0):
-            raise ValueError(f"tumour_scale must be > 0, got {tumour_scale}")
-        self.tumour_scale = scales.copy()
-        vol = twin.volume
-        self._tumours = []
-        for m, s in zip(twin.patient.tumours, scales, strict=True):
-            c = m.centroid()
-            v = c + s * (m.vertices - c)
-            self._tumours.append((SurfaceMesh(v, m.faces), embed(v, vol)))
-        self._vessels = [(v.mesh.faces, embed(v.mesh.vertices, vol)) for v in twin.patient.vessels]
+        n_vessels = len(twin.patient.vessels)
         self.T_head_us = g.T_head_us(twin.config.probe)
-        self._bmode = BModeSynthesizer(g.shape, g.scale, len(self._vessels), self.tissue,
+        self._bmode = BModeSynthesizer(g.shape, g.scale, n_vessels, self.tissue,
                                        speckle_key(seed))
         self._T_preop_world = inv_T(twin.config.T_world_preop)
 
@@ -137,15 +118,6 @@ class UltrasoundProbe:
             names[Label.VESSEL + i] = v.name
         return names
 
-    def tumours_world(self) -> list[np.ndarray]:
-        """The imaged (evolved) tumours' deformed vertices in world, one (M, 3) per tumour."""
-        nodes = self.twin.liver_nodes_world()
-        return [e.apply(nodes, self.twin.volume.tets) for _, e in self._tumours]
-
-    def tumour_meshes(self) -> list[SurfaceMesh]:
-        """The imaged (evolved) tumours in preop, undeformed."""
-        return [m for m, _ in self._tumours]
-
     def T_world_us(self) -> np.ndarray:
         """(4, 4) us -> world for the current head pose."""
         return self.twin.T_world_head() @ self.T_head_us
@@ -155,10 +127,12 @@ class UltrasoundProbe:
         T = self.T_world_us() if T_world_us is None else np.asarray(T_world_us, float)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise ValueError("T_world_us must be a finite (4, 4) transform")
-        vol = self.twin.volume
-        nodes = self.twin.liver_nodes_world()
-        tum = [(e.apply(nodes, vol.tets), m.faces) for m, e in self._tumours]
-        ves = [(e.apply(nodes, vol.tets), f) for f, e in self._vessels]
+        twin, vol = self.twin, self.twin.volume
+        nodes = twin.liver_nodes_world()
+        tum = [(v, m.faces) for v, m in zip(twin.tumours_world(), twin.tumours_intraop,
+                                            strict=True)]
+        ves = [(v, vessel.mesh.faces) for v, vessel in zip(twin.vessels_world(),
+                                                            twin.patient.vessels, strict=True)]
         return slice_labels(inv_T(T), self.geometry.scale, self.geometry.shape, nodes,
                             vol.nodes, vol.tets, vol.boundary_faces, tum, ves, self.stride)
 
