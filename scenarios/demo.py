@@ -154,7 +154,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0) -> Path:
             back = (np.argwhere(frame.mask_shaft).mean(axis=0)[::-1]
                     if frame.mask_shaft.any() else None)
             est = estimate_pose(frame.mask_head, intr.K, intr.dist, cfg.probe.radius, rng=rng,
-                                back_hint_px=back)
+                                back_hint_px=back, fov_mask=renderer.fov_mask)
             lup_s += time.perf_counter() - tic
             T = gt["T_cam_head"]
             row = {"time": twin.time, "force": gt["contact_force"], "contact": gt["contact"],

@@ -77,7 +77,8 @@ class LaparoscopeRenderer:
         self.scene_option.geomgroup[GEOM_GROUP_SHAFT] = int(show_shaft)
         intr = twin.config.intrinsics
         r = twin.config.fov_mask_radius
-        self._fov = None if r is None else circular_fov_mask(intr.width, intr.height, r)
+        # (H, W) bool circular field of view of the laparoscope, or None (full frame).
+        self.fov_mask = None if r is None else circular_fov_mask(intr.width, intr.height, r)
 
     def close(self) -> None:
         self._rgb.close()
@@ -93,8 +94,8 @@ class LaparoscopeRenderer:
         """(H, W, 3) uint8 RGB of the current state."""
         self._rgb.update_scene(self.twin.data, self.twin.camera_id, self.scene_option)
         rgb = self.twin.canvas.resample(self._rgb.render())
-        if self._fov is not None:
-            rgb = rgb * self._fov[..., None].astype(np.uint8)
+        if self.fov_mask is not None:
+            rgb = rgb * self.fov_mask[..., None].astype(np.uint8)
         return rgb
 
     def render_masks_depth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -121,10 +122,10 @@ class LaparoscopeRenderer:
         # Beyond the far plane nothing was drawn.
         far = twin.model.vis.map.zfar * twin.model.stat.extent
         depth[depth >= 0.999 * far] = np.inf
-        if self._fov is not None:
-            mask_head &= self._fov
-            mask_shaft &= self._fov
-            depth[~self._fov] = np.inf
+        if self.fov_mask is not None:
+            mask_head &= self.fov_mask
+            mask_shaft &= self.fov_mask
+            depth[~self.fov_mask] = np.inf
         return mask_head, mask_shaft, depth
 
     def render(self) -> LaparoscopeFrame:

@@ -38,7 +38,7 @@ def test_head_mask_matches_analytic_silhouette_for_odd_intrinsics(odd_twin, cmd)
                                INTR.dist, (INTR.width, INTR.height))
     with LaparoscopeRenderer(odd_twin, show_shaft=False) as r:
         rendered = r.render_masks_depth()[0]
-    fov = r._fov
+    fov = r.fov_mask
     analytic &= fov
     assert analytic.sum() > 300
     assert silhouette_iou(rendered, analytic) >= 0.95
