@@ -21,6 +21,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from scenarios.bench.sim import bench_sim
 
         result = bench_sim(quick=args.quick)
+    elif args.target == "env":
+        from scenarios.bench.env import bench_env
+
+        result = bench_env(quick=args.quick)
     elif args.target == "us":
         from scenarios.bench.us import bench_us
 
@@ -62,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_demo)
 
     b = sub.add_parser("bench", help="measure speed (prints figures; never asserts)")
-    b.add_argument("target", choices=["sim", "lup", "us"])
+    b.add_argument("target", choices=["sim", "lup", "us", "env"])
     b.add_argument("--json", action="store_true", help="print JSON")
     b.add_argument("--quick", action="store_true", help="fewer repetitions")
     b.set_defaults(func=_cmd_bench)

@@ -150,7 +150,9 @@ class Twin:
         self._T_world_cam = np.eye(4)
         self.set_laparoscope(LaparoscopeCommand())
         self.set_probe(ProbeCommand(), teleport=True)
-        self._deformation_force = self._deformation_field()
+        self._preset_force = self._deformation_field()
+        self._external = np.zeros(3)
+        self._applied_force = self._preset_force
         self._settle()
         self._initial_state = self._get_state()
         self._initial_nodes = self.liver_nodes_world()
@@ -196,6 +198,26 @@ class Twin:
         qfrc[self._flex_dofs] = (node_mass[:, None] * accel).ravel()
         return qfrc
 
+    def set_external_acceleration(self, a_world: np.ndarray) -> None:
+        """Apply a uniform acceleration (3,) m/s^2 (world) to the liver, on top of the preset.
+
+        It acts on every free flex vertex as the force m_i * a, from the next `step` on,
+        against the pinned attachment (the liver deforms; it does not fly off): a
+        breathing motion, for example. `reset()` sets it back to zero.
+        """
+        a = np.asarray(a_world, dtype=float)
+        if a.shape != (3,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"a_world must be a finite (3,) acceleration, got {a_world}")
+        force = self._preset_force.copy()
+        node_mass = self.model.body_mass[self._vert_body[self._free_vert]]
+        force[self._flex_dofs] += (node_mass[:, None] * a).ravel()
+        self._applied_force = force
+        self._external = a.copy()
+
+    def external_acceleration(self) -> np.ndarray:
+        """(3,) the uniform acceleration now applied to the liver, m/s^2 (world)."""
+        return self._external.copy()
+
     def _settle(self, max_seconds: float = 6.0, speed: float = 5e-4) -> None:
         """Step until the liver is at rest (every vertex slower than `speed`, m/s)."""
         dt = self.config.timestep
@@ -216,6 +238,8 @@ class Twin:
         """Return to the settled start-up state (deformation applied, probe at rest)."""
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         mujoco.mj_setState(self.model, self.data, self._initial_state, spec)
+        self._applied_force = self._preset_force
+        self._external = np.zeros(3)
         for w in self.data.warning:
             w.number = 0
         mujoco.mj_forward(self.model, self.data)
@@ -257,7 +281,7 @@ class Twin:
         """Advance the physics by `n` timesteps, checking for divergence after each."""
         m, d = self.model, self.data
         for _ in range(n):
-            d.qfrc_applied[:] = self._deformation_force
+            d.qfrc_applied[:] = self._applied_force
             mujoco.mj_step(m, d)
             self._check_stable()
         # mj_step leaves body, camera and flex-vertex positions at the start of its last

@@ -148,3 +148,18 @@ def test_gt_accessors_describe_one_state_after_stepping(fresh):
     np.testing.assert_allclose(fresh.T_world_head(), head, atol=1e-12)
     np.testing.assert_allclose(fresh.liver_nodes_world(), nodes, atol=1e-12)
     np.testing.assert_allclose(fresh.levers(), levers, atol=0)
+
+
+def test_external_acceleration_pulls_the_liver_and_reset_clears_it(fresh):
+    before = fresh.liver_surface_world()
+    fresh.set_external_acceleration(np.array([0.0, 4.0, 0.0]))
+    fresh.step(50)
+    np.testing.assert_array_equal(fresh.external_acceleration(), [0.0, 4.0, 0.0])
+    shift = (fresh.liver_surface_world() - before)[:, 1]
+    assert np.median(shift) > 1e-3  # caudal (+y world)
+    fresh.reset()
+    np.testing.assert_array_equal(fresh.external_acceleration(), np.zeros(3))
+    fresh.step(20)
+    np.testing.assert_allclose(fresh.liver_surface_world(), before, atol=5e-4)
+    with pytest.raises(ValueError, match="a_world"):
+        fresh.set_external_acceleration(np.array([np.nan, 0.0, 0.0]))

@@ -1,0 +1,42 @@
+"""Full 6-DoF LUS probe tracking (thesis chapter 4): LUP*/LARLUS, MSPDR, quadruplet UKFs."""
+
+from algorithms.tracking.frames import covariance_norm_mm_deg, rotation_from_axis_normal
+from algorithms.tracking.larlus import (
+    LarlusOptions,
+    SixDofEstimate,
+    TransducerSide,
+    larlus_pose,
+    plane_normal_from_shaft,
+)
+from algorithms.tracking.mspdr import (
+    MotionSixthDof,
+    MspdrOptions,
+    TrajectoryPlane,
+    fit_trajectory_plane,
+)
+from algorithms.tracking.shaft import ShaftLines, ShaftOptions, fit_shaft_lines
+from algorithms.tracking.tracker import Method, ProbeTracker, TrackedPose, TrackerOptions
+from algorithms.tracking.ukf import QuadrupletFilter, UkfOptions
+
+__all__ = [
+    "LarlusOptions",
+    "Method",
+    "MotionSixthDof",
+    "MspdrOptions",
+    "ProbeTracker",
+    "QuadrupletFilter",
+    "ShaftLines",
+    "ShaftOptions",
+    "SixDofEstimate",
+    "TrackedPose",
+    "TrackerOptions",
+    "TrajectoryPlane",
+    "TransducerSide",
+    "UkfOptions",
+    "covariance_norm_mm_deg",
+    "fit_shaft_lines",
+    "fit_trajectory_plane",
+    "larlus_pose",
+    "plane_normal_from_shaft",
+    "rotation_from_axis_normal",
+]
