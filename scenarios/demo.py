@@ -1,11 +1,12 @@
 """`lustwin demo`: the flagship closed-loop scenario on the default patient.
 
 The probe sweeps the liver under force control, the laparoscope and the
-virtual ultrasound render, LUP estimates the probe-head pose from each frame's
-head mask, and the run writes an MP4 (laparoscope overlay beside the B-mode
-slice), error plots against GT and a Markdown report. Stages that later issues
-add (6-DoF tracking, the AR plane overlay, registration) join this loop as they
-land.
+virtual ultrasound render, the tracker (LUP for 5 DoF, LARLUS for the sixth
+from the shaft, UKF filtering) estimates the probe pose from each frame's head
+and shaft masks, and the AR overlay of the ultrasound plane is drawn where the
+tracker's covariance gate allows. The run writes an MP4 (AR view beside the
+B-mode slice and the depth), error plots against GT and a Markdown report. The
+registration (issue 7) joins this loop when it lands.
 """
 
 from __future__ import annotations
@@ -23,8 +24,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from algorithms.lup import estimate_pose  # noqa: E402
+from algorithms.ar import OverlayMode, UltrasoundPlane, render_overlay  # noqa: E402
 from algorithms.metrics import pose_errors  # noqa: E402
+from algorithms.tracking import ProbeTracker, TrackedPose  # noqa: E402
 from scenarios.policies import ContactSweep  # noqa: E402
 from twin.camera import CameraIntrinsics  # noqa: E402
 from twin.config import DeformationPreset, SceneConfig  # noqa: E402
@@ -34,7 +36,9 @@ from twin.sim import Twin  # noqa: E402
 from twin.ultrasound import UltrasoundFrame, UltrasoundProbe  # noqa: E402
 
 _ERROR_NAMES = ("out_of_plane", "in_plane_lateral", "in_plane_depth", "in_plane_rot",
-                "out_of_plane_rot")
+                "out_of_plane_rot", "self_rot")
+# The AR view shows each visualisation mode of thesis 4.4.4 in turn, 4 s each.
+_MODES = (OverlayMode.PLANE_OUTLINE, OverlayMode.BLENDED, OverlayMode.BLENDED_WITH_INSET)
 
 
 def _draw_axis(img: np.ndarray, intr: CameraIntrinsics, tip: np.ndarray, axis: np.ndarray,
@@ -62,11 +66,17 @@ def _ultrasound_panel(us: UltrasoundFrame, height: int) -> np.ndarray:
     return panel
 
 
-def _compose(frame, us: UltrasoundFrame, gt: dict, est, intr: CameraIntrinsics,
+def _compose(frame, us: UltrasoundFrame, gt: dict, tp: TrackedPose, intr: CameraIntrinsics,
              head_length: float, t: float) -> np.ndarray:
-    """Left: laparoscope with GT (blue) and LUP (green) head axes and GT tumour outlines.
-    Middle: the B-mode slice. Right: metric depth with the probe masks."""
+    """Left: the AR view (the ultrasound plane placed with the tracked 6-DoF pose), with
+    the GT (blue) and estimated (green) head axes and GT tumour outlines. Middle: the
+    B-mode slice. Right: metric depth with the probe masks."""
+    mode = _MODES[int(t // 4.0) % len(_MODES)]
     left = frame.rgb.copy()
+    if tp.overlay_visible:
+        plane = UltrasoundPlane(gt["T_head_us"], gt["us_scale"], us.bmode.shape[::-1])
+        left = render_overlay(left, us.bmode, tp.T_cam_head, plane, intr.K, intr.dist, mode,
+                              frame.mask_head | frame.mask_shaft)
     for tum in gt["tumours_cam"]:
         uv = intr.project(tum).astype(np.float32)
         if len(uv) >= 3 and np.all(np.isfinite(uv)):
@@ -74,15 +84,19 @@ def _compose(frame, us: UltrasoundFrame, gt: dict, est, intr: CameraIntrinsics,
             cv2.polylines(left, [hull], True, (255, 220, 0), 1, cv2.LINE_AA)
     T = gt["T_cam_head"]
     _draw_axis(left, intr, T[:3, 3], T[:3, 2], head_length, (60, 120, 255), 2)
-    if est.ok:
-        _draw_axis(left, intr, est.tip, est.axis, head_length, (0, 255, 0), 1)
+    if tp.T_cam_head is not None:
+        _draw_axis(left, intr, tp.T_cam_head[:3, 3], tp.T_cam_head[:3, 2], head_length,
+                   (0, 255, 0), 1)
     depth = np.where(np.isfinite(frame.depth), frame.depth, 0.3)
     d8 = np.clip((depth - 0.03) / 0.2 * 255, 0, 255).astype(np.uint8)
     right = cv2.applyColorMap(255 - d8, cv2.COLORMAP_VIRIDIS)[..., ::-1].copy()
     right[frame.mask_head] = (0, 255, 0)
     right[frame.mask_shaft] = (255, 0, 255)
     canvas = np.concatenate([left, _ultrasound_panel(us, left.shape[0]), right], axis=1)
-    label = f"t={t:5.2f}s  force={gt['contact_force']:.2f}N  LUP: {'ok' if est.ok else est.reason}"
+    verdict = (f"{tp.method.name} {tp.num_dof}-DoF"
+               + (f" AR {mode.name.lower()}" if tp.overlay_visible else "")
+               + (f" ({tp.reason})" if tp.reason else ""))
+    label = f"t={t:5.2f}s  force={gt['contact_force']:.2f}N  {verdict}"
     cv2.putText(canvas, label, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
                 cv2.LINE_AA)
     return canvas
@@ -102,7 +116,8 @@ def _plot(out: Path, times: np.ndarray, errors: dict[str, np.ndarray],
     axes[2].plot(times, force, color="k")
     axes[2].set_ylabel("contact force (N)")
     axes[2].set_xlabel("time (s)")
-    fig.suptitle("LUP on GT head masks vs twin GT (Sec. 2.4.1 error frames)")
+    fig.suptitle("Tracked probe pose (LUP + LARLUS + UKF) on GT masks vs twin GT "
+                 "(Sec. 2.4.1 frames)")
     fig.tight_layout()
     path = out / "errors.png"
     fig.savefig(path, dpi=110)
@@ -131,11 +146,12 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0) -> Path:
     policy = ContactSweep(twin)
     ultrasound = UltrasoundProbe(twin, seed=seed)
     rng = np.random.default_rng(seed)
+    tracker = ProbeTracker(intr.K, intr.dist, rng=rng)
     frame_dt = 0.05
     steps = round(frame_dt / cfg.timestep)
     n_frames = round(duration / frame_dt)
     rows, video = [], []
-    sim_s = render_s = lup_s = 0.0
+    sim_s = render_s = track_s = 0.0
     with LaparoscopeRenderer(twin) as renderer:
         for _ in tqdm(range(n_frames), desc="demo", unit="frame"):
             tic = time.perf_counter()
@@ -149,22 +165,23 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0) -> Path:
             gt = ground_truth(twin, frame) | ultrasound_ground_truth(us)
             render_s += time.perf_counter() - tic
             tic = time.perf_counter()
-            # The shaft tells LUP which end of the head is the articulation (a capsule
-            # looks alike from both ends).
-            back = (np.argwhere(frame.mask_shaft).mean(axis=0)[::-1]
-                    if frame.mask_shaft.any() else None)
-            est = estimate_pose(frame.mask_head, intr.K, intr.dist, cfg.probe.radius, rng=rng,
-                                back_hint_px=back, fov_mask=renderer.fov_mask)
-            lup_s += time.perf_counter() - tic
+            tp = tracker.update(frame.mask_head, frame.mask_shaft, twin.time)
+            track_s += time.perf_counter() - tic
             T = gt["T_cam_head"]
             row = {"time": twin.time, "force": gt["contact_force"], "contact": gt["contact"],
                    "coupled": gt["coupled"], "tumour_in_slice": bool(us.tumour_mask.any()),
-                   "ok": est.ok, "reason": "" if est.ok else est.reason}
-            if est.ok:
-                e = pose_errors(est.tip, est.axis, T[:3, 3], T[:3, 2])
+                   "ok": tp.T_cam_head is not None, "dof": tp.num_dof,
+                   "overlay": tp.overlay_visible, "reason": tp.reason}
+            if tp.T_cam_head is not None:
+                Te = tp.T_cam_head
+                e = pose_errors(Te[:3, 3], Te[:3, 2], T[:3, 3], T[:3, 2],
+                                R_est=Te[:3, :3] if tp.num_dof == 6 else None,
+                                R_gt=T[:3, :3] if tp.num_dof == 6 else None)
                 row.update({k: float(getattr(e, k)) for k in _ERROR_NAMES})
+                if tp.num_dof != 6:
+                    row["self_rot"] = float("nan")
             rows.append(row)
-            video.append(_compose(frame, us, gt, est, intr, cfg.probe.head_length, twin.time))
+            video.append(_compose(frame, us, gt, tp, intr, cfg.probe.head_length, twin.time))
 
     imageio.mimwrite(out / "demo.mp4", video, fps=round(1 / frame_dt), macro_block_size=1)
     imageio.imwrite(out / "frame.png", video[len(video) // 2])
@@ -172,7 +189,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0) -> Path:
     force = np.array([r["force"] for r in rows])
     errors = {k: np.array([r.get(k, np.nan) for r in rows]) for k in _ERROR_NAMES}
     _plot(out, times, errors, force)
-    summary = _summary(rows, errors, build_s, sim_s, render_s, lup_s, n_frames * steps,
+    summary = _summary(rows, errors, build_s, sim_s, render_s, track_s, n_frames * steps,
                        cfg.timestep, intr)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     report = out / "report.md"
@@ -180,20 +197,23 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0) -> Path:
     return report
 
 
-def _summary(rows, errors, build_s, sim_s, render_s, lup_s, n_steps, dt, intr) -> dict:
+def _summary(rows, errors, build_s, sim_s, render_s, track_s, n_steps, dt, intr) -> dict:
     ok = np.array([r["ok"] for r in rows])
+    six = np.array([r["dof"] == 6 for r in rows])
     stats = {}
     for k, v in errors.items():
         v = v[np.isfinite(v)]
         scale, unit = (1e3, "mm") if k in _ERROR_NAMES[:3] else (180 / np.pi, "deg")
         stats[f"{k}_{unit}"] = {"mae": float(np.abs(v).mean() * scale) if v.size else None,
                                 "sd": float(v.std() * scale) if v.size else None}
-    reasons = sorted({r["reason"] for r in rows if not r["ok"]})
+    reasons = sorted({r["reason"] for r in rows if r["reason"]})
     return {
         "frames": len(rows),
         "image": f"{intr.width}x{intr.height}",
-        "lup_success_rate": float(ok.mean()),
-        "lup_failure_reasons": reasons,
+        "pose_rate": float(ok.mean()),
+        "six_dof_rate": float(six.mean()),
+        "overlay_rate": float(np.mean([r["overlay"] for r in rows])),
+        "tracker_reasons": reasons,
         "contact_fraction": float(np.mean([r["contact"] for r in rows])),
         "coupled_fraction": float(np.mean([r["coupled"] for r in rows])),
         "tumour_in_slice_fraction": float(np.mean([r["tumour_in_slice"] for r in rows])),
@@ -202,7 +222,7 @@ def _summary(rows, errors, build_s, sim_s, render_s, lup_s, n_steps, dt, intr) -
         "build_s": round(build_s, 2),
         "sim_real_time_factor": round(n_steps * dt / sim_s, 2),
         "render_fps": round(len(rows) / render_s, 1),
-        "lup_ms_per_frame": round(1e3 * lup_s / len(rows), 2),
+        "tracker_ms_per_frame": round(1e3 * track_s / len(rows), 2),
     }
 
 
@@ -212,21 +232,25 @@ def _report(s: dict, quick: bool) -> str:
         "",
         f"Default patient, pneumoperitoneum preset, {s['frames']} laparoscope frames at "
         f"{s['image']}{' (quick smoke run)' if quick else ''}. The probe sweeps the liver "
-        "holding 0.8 N; LUP (thesis Algorithm 2 with the nonlinear refinement) estimates "
-        "the 5-DoF head pose from each frame's exact head mask.",
+        "over a tumour holding 0.8 N; the tracker estimates the 6-DoF probe pose from each "
+        "frame's exact head and shaft masks (LUP, thesis Algorithm 2 with the nonlinear "
+        "refinement, for 5 DoF; LARLUS, Algorithm 3, for the sixth; quadruplet UKFs) and "
+        "the AR overlay shows the ultrasound plane when the covariance gate passes, cycling "
+        "through the three visualisation modes of thesis 4.4.4.",
         "",
         "![frame](frame.png)",
         "",
-        "Left: laparoscope image with the GT head axis (blue), the LUP estimate (green) "
-        "and the GT tumour outlines (yellow). Middle: the virtual B-mode slice with the "
+        "Left: the AR view, with the GT head axis (blue), the tracked axis (green) and the "
+        "GT tumour outlines (yellow). Middle: the virtual B-mode slice with the "
         "exact tumour contours (yellow). Right: metric depth, head (green) and shaft "
         "(magenta) masks. Video: `demo.mp4`.",
         "",
-        "## LUP errors against GT (Sec. 2.4.1 frames)",
+        "## Tracking errors against GT (Sec. 2.4.1 frames)",
         "",
-        f"Success rate: {s['lup_success_rate']:.0%} of frames"
-        + (f" (failures: {', '.join(s['lup_failure_reasons'])})" if s["lup_failure_reasons"]
-           else "") + ".",
+        f"A pose in {s['pose_rate']:.0%} of frames, 6 DoF in {s['six_dof_rate']:.0%}, the "
+        f"overlay shown in {s['overlay_rate']:.0%}"
+        + (f" (reasons given otherwise: {'; '.join(s['tracker_reasons'])})"
+           if s["tracker_reasons"] else "") + ". Self-rotation is scored on 6-DoF frames.",
         "",
         "| component | MAE | SD |",
         "|---|---|---|",
@@ -246,11 +270,11 @@ def _report(s: dict, quick: bool) -> str:
         f"tumour in the slice in {s['tumour_in_slice_fraction']:.0%}",
         f"- scene build {s['build_s']} s; physics real-time factor {s['sim_real_time_factor']}; "
         f"rendering {s['render_fps']} frames/s (laparoscope RGB, masks, depth and the "
-        f"ultrasound slice); LUP "
-        f"{s['lup_ms_per_frame']} ms/frame",
+        f"ultrasound slice); "
+        f"tracker {s['tracker_ms_per_frame']} ms/frame",
         "",
-        "Not in this demo yet: 6-DoF tracking, the AR overlay of the imaging plane and the "
-        "registration (they join as their issues land).",
+        "Not in this demo yet: MSPDR (the shaft stays in view here), the iSAM2 filter and "
+        "the registration of the preoperative model (issue 7).",
         "",
     ]
     return "\n".join(lines)
