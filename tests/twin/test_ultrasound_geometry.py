@@ -15,7 +15,7 @@ from twin.config import ProbeGeometry
 from twin.transforms import apply_T, inv_T, make_T
 from twin.ultrasound import UltrasoundGeometry
 from twin.ultrasound.labels import to_plane_px
-from twin.ultrasound.slicing import section_contours, section_mask, tet_section
+from twin.ultrasound.slicing import section_band, section_contours, section_mask, tet_section
 
 
 def test_T_head_us_frames_and_scales() -> None:
@@ -105,6 +105,27 @@ def test_section_mask_is_exact_at_pixel_centres(seed: int, offset: float) -> Non
     inside_image = all(np.all((c >= 0) & (c <= np.array(shape[::-1]) - 1)) for c in loops)
     if mask.sum() > 200 and inside_image:
         assert mask.sum() == pytest.approx(area, rel=0.1)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_section_band_is_the_mask_on_the_rows_it_spans(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    axes = rng.uniform(0.004, 0.012, 3)
+    mesh = ellipsoid_mesh(np.zeros(3), axes, Rotation.random(random_state=seed).as_matrix())
+    shape, scale = (90, 70), np.array([3e-4, 4e-4])
+    T_world_us = _random_plane(rng, np.zeros(3), shape, scale, 0.3 * axes.min())
+    pts = to_plane_px(inv_T(T_world_us), scale, mesh.vertices)
+    mask = section_mask(pts, mesh.faces, shape)
+    r0, band = section_band(pts, mesh.faces, shape)
+    rows = np.flatnonzero(mask.any(axis=1))
+    assert band.shape[1] == shape[1] and len(rows) > 0
+    assert r0 <= rows[0] and rows[-1] < r0 + len(band)
+    np.testing.assert_array_equal(mask[r0 : r0 + len(band)], band)
+    assert not mask[:r0].any() and not mask[r0 + len(band) :].any()
+    # A plane beside the mesh: an empty band, an empty mask.
+    far = pts + np.array([0.0, 0.0, 1.0])
+    assert len(section_band(far, mesh.faces, shape)[1]) == 0
+    assert not section_mask(far, mesh.faces, shape).any()
 
 
 def test_tet_section_finds_the_containing_tet() -> None:

@@ -18,7 +18,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from twin.ultrasound.slicing import section_contours, section_mask, tet_section
+from twin.ultrasound.slicing import section_band, section_contours, section_mask, tet_section
 
 
 class Label(IntEnum):
@@ -134,17 +134,21 @@ def slice_labels(
     owner: list[int] = []
     if _crosses(nodes_px, shape):
         liver = section_mask(nodes_px, boundary_faces, shape)
-        labels[liver] = Label.PARENCHYMA
+        labels = liver.astype(np.uint8)  # Label.PARENCHYMA == 1 inside, BACKGROUND outside
         for i, (v, f) in enumerate(vessels_world):
             p = to_plane_px(T_us_world, scale, v)
             if _crosses(p, shape):
-                labels[section_mask(p, f, shape) & liver] = Label.VESSEL + i
+                r0, band = section_band(p, f, shape)
+                rows = slice(r0, r0 + len(band))
+                labels[rows][band & liver[rows]] = Label.VESSEL + i
         for i, (v, f) in enumerate(tumours_world):
             p = to_plane_px(T_us_world, scale, v)
             if _crosses(p, shape):
-                m = section_mask(p, f, shape) & liver
-                labels[m] = Label.TUMOUR
-                tumour_ids[m] = i
+                r0, band = section_band(p, f, shape)
+                rows = slice(r0, r0 + len(band))
+                m = band & liver[rows]
+                labels[rows][m] = Label.TUMOUR
+                tumour_ids[rows][m] = i
                 loops = section_contours(p, f)
                 contours += loops
                 owner += [i] * len(loops)

@@ -20,6 +20,7 @@ point of each pixel is the same barycentric combination of the preop nodes
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 # Barycentric slack so that pixels on a face shared by two tets are never lost to rounding.
@@ -35,13 +36,15 @@ def _edge_crossings(
         (S, 2, 2) segment endpoints (u, v), (S, 2) int64 keys of the edges they lie on,
         and (S,) int64 face indices.
     """
-    side = pts[:, 2] >= 0.0  # z == 0 counts as above: consistent for shared vertices
+    # z == 0 counts as above: consistent for shared vertices.
+    side = (pts[:, 2] >= 0.0).view(np.uint8)
     s = side[faces]
-    cross = np.flatnonzero(s.any(axis=1) & ~s.all(axis=1))
+    n_above = s[:, 0] + s[:, 1] + s[:, 2]
+    cross = np.flatnonzero((n_above != 0) & (n_above != 3))
     if len(cross) == 0:
         return np.zeros((0, 2, 2)), np.zeros((0, 2), np.int64), cross
     f = faces[cross]
-    sf = s[cross]
+    sf = s[cross].view(bool)
     # Each straddling triangle has exactly two edges whose ends differ in side.
     e = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1)  # (S, 3, 2)
     es = np.stack([sf[:, 0] != sf[:, 1], sf[:, 1] != sf[:, 2], sf[:, 2] != sf[:, 0]], axis=1)
@@ -55,6 +58,45 @@ def _edge_crossings(
     return p, keys, cross
 
 
+def section_band(
+    pts: np.ndarray, faces: np.ndarray, shape: tuple[int, int]
+) -> tuple[int, np.ndarray]:
+    """`section_mask` restricted to the rows the section spans.
+
+    Returns:
+        r0 and a (n, w) bool mask of image rows [r0, r0 + n) (n = 0 if the section
+        covers no pixel row); the rest of the image is outside.
+    """
+    h, w = shape
+    seg, _, _ = _edge_crossings(pts, faces)
+    empty = (0, np.zeros((0, w), bool))
+    if len(seg) == 0:
+        return empty
+    p, q = seg[:, 0], seg[:, 1]
+    lo = np.minimum(p[:, 1], q[:, 1])
+    hi = np.maximum(p[:, 1], q[:, 1])
+    r0 = np.clip(np.ceil(lo), 0, h).astype(np.int64)
+    r1 = np.clip(np.ceil(hi), 0, h).astype(np.int64)  # rows r0 <= j < r1 satisfy lo <= j < hi
+    n = r1 - r0
+    keep = n > 0
+    if not keep.any():
+        return empty
+    p, q, r0, r1, n = p[keep], q[keep], r0[keep], r1[keep], n[keep]
+    b0, b1 = int(r0.min()), int(r1.max())
+    sid = np.repeat(np.arange(len(n)), n)
+    rows = r0[sid] + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))
+    dv = q[sid, 1] - p[sid, 1]
+    u = p[sid, 0] + (rows - p[sid, 1]) * (q[sid, 0] - p[sid, 0]) / dv
+    col = np.clip(np.ceil(u), 0, w).astype(np.int64)
+    toggles = np.bincount((rows - b0) * (w + 1) + col, minlength=(b1 - b0) * (w + 1))
+    # Parity of each row's running toggle count: uint8 keeps it (mod 256), and the row
+    # prefix sums are differences of OpenCV's 2-D integral image (much faster than cumsum).
+    s = cv2.integral(toggles.astype(np.uint8).reshape(b1 - b0, w + 1))
+    inside = s[1:, 1 : w + 1] - s[:-1, 1 : w + 1]
+    inside &= 1
+    return b0, inside.astype(bool)
+
+
 def section_mask(pts: np.ndarray, faces: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     """Pixels inside the plane section of a closed triangle mesh.
 
@@ -66,27 +108,10 @@ def section_mask(pts: np.ndarray, faces: np.ndarray, shape: tuple[int, int]) -> 
     Returns:
         (h, w) bool mask of the pixel centres inside the section.
     """
-    h, w = shape
-    seg, _, _ = _edge_crossings(pts, faces)
-    if len(seg) == 0:
-        return np.zeros(shape, bool)
-    p, q = seg[:, 0], seg[:, 1]
-    lo = np.minimum(p[:, 1], q[:, 1])
-    hi = np.maximum(p[:, 1], q[:, 1])
-    r0 = np.clip(np.ceil(lo), 0, h).astype(np.int64)
-    r1 = np.clip(np.ceil(hi), 0, h).astype(np.int64)  # rows r0 <= j < r1 satisfy lo <= j < hi
-    n = r1 - r0
-    keep = n > 0
-    if not keep.any():
-        return np.zeros(shape, bool)
-    p, q, r0, n = p[keep], q[keep], r0[keep], n[keep]
-    sid = np.repeat(np.arange(len(n)), n)
-    rows = r0[sid] + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))
-    dv = q[sid, 1] - p[sid, 1]
-    u = p[sid, 0] + (rows - p[sid, 1]) * (q[sid, 0] - p[sid, 0]) / dv
-    col = np.clip(np.ceil(u), 0, w).astype(np.int64)
-    toggles = np.bincount(rows * (w + 1) + col, minlength=h * (w + 1)).reshape(h, w + 1)
-    return (np.cumsum(toggles[:, :w], axis=1) & 1).astype(bool)
+    r0, band = section_band(pts, faces, shape)
+    mask = np.zeros(shape, bool)
+    mask[r0 : r0 + len(band)] = band
+    return mask
 
 
 def section_contours(pts: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
@@ -128,6 +153,16 @@ def section_contours(pts: np.ndarray, faces: np.ndarray) -> list[np.ndarray]:
     return loops
 
 
+def _max4(x: np.ndarray) -> np.ndarray:
+    """Max over axis 1 of length 4 (numpy's reduction over a short axis is slow)."""
+    return np.maximum(np.maximum(x[:, 0], x[:, 1]), np.maximum(x[:, 2], x[:, 3]))
+
+
+def _min4(x: np.ndarray) -> np.ndarray:
+    """Min over axis 1 of length 4."""
+    return np.minimum(np.minimum(x[:, 0], x[:, 1]), np.minimum(x[:, 2], x[:, 3]))
+
+
 def tet_section(
     nodes_px: np.ndarray,
     tets: np.ndarray,
@@ -149,28 +184,31 @@ def tet_section(
     """
     h, w = shape
     hs, ws = -(-h // stride), -(-w // stride)
-    z = nodes_px[tets, 2]
-    uv = nodes_px[tets, :2]
-    lo, hi = uv.min(axis=1), uv.max(axis=1)
-    sel = np.flatnonzero(
-        (z.min(axis=1) <= 0) & (z.max(axis=1) >= 0)
-        & (hi[:, 0] >= 0) & (lo[:, 0] <= w - 1) & (hi[:, 1] >= 0) & (lo[:, 1] <= h - 1)
-    )
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 4)))
+    # A tet crosses z = 0 iff some node has z <= 0 and some z >= 0: one byte per node
+    # (bit 0: below, bit 1: above), gathered per tet and or-ed as one uint32 per tet.
+    z = nodes_px[:, 2]
+    side = (z <= 0).view(np.uint8) | ((z >= 0).view(np.uint8) << 1)
+    st = np.ascontiguousarray(side[tets]).view(np.uint32).ravel()
+    sel = np.flatnonzero((st & 0x01010101 != 0) & (st & 0x02020202 != 0))
+    uv = nodes_px[tets[sel], :2]
+    lo, hi = _min4(uv), _max4(uv)
+    inside = (hi[:, 0] >= 0) & (lo[:, 0] <= w - 1) & (hi[:, 1] >= 0) & (lo[:, 1] <= h - 1)
+    sel, lo, hi = sel[inside], lo[inside], hi[inside]
     if len(sel) == 0:
         return empty
     c = nodes_px[tets[sel]]  # (n, 4, 3)
     M = np.ones((len(sel), 4, 4))
     M[:, :3, :] = np.transpose(c, (0, 2, 1))
     ok = np.abs(np.linalg.det(M)) > 1e-18
-    sel, M = sel[ok], M[ok]
+    sel, M, lo, hi = sel[ok], M[ok], lo[ok], hi[ok]
     Minv = np.linalg.inv(M)
     # lambda_k(u, v) = A_k u + B_k v + C_k on z = 0, u and v in sub-grid units.
     A = Minv[:, :, 0] * stride
     B = Minv[:, :, 1] * stride
     C = Minv[:, :, 3]
-    r0 = np.clip(np.ceil(lo[sel, 1] / stride), 0, hs).astype(np.int64)
-    r1 = np.clip(np.floor(hi[sel, 1] / stride) + 1, 0, hs).astype(np.int64)
+    r0 = np.clip(np.ceil(lo[:, 1] / stride), 0, hs).astype(np.int64)
+    r1 = np.clip(np.floor(hi[:, 1] / stride) + 1, 0, hs).astype(np.int64)
     n = np.maximum(r1 - r0, 0)
     pid = np.repeat(np.arange(len(sel)), n)
     rows = r0[pid] + (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n))
@@ -178,8 +216,8 @@ def tet_section(
     rest = B[pid] * rows[:, None] + C[pid] + _BARY_EPS  # (R, 4): lambda = a u + rest >= 0
     with np.errstate(divide="ignore", invalid="ignore"):
         bound = -rest / a
-    lower = np.where(a > 0, bound, -np.inf).max(axis=1)
-    upper = np.where(a < 0, bound, np.inf).min(axis=1)
+    lower = _max4(np.where(a > 0, bound, -np.inf))
+    upper = _min4(np.where(a < 0, bound, np.inf))
     never = ((a == 0) & (rest < 0)).any(axis=1)
     c0 = np.clip(np.ceil(lower), 0, ws).astype(np.int64)
     c1 = np.clip(np.floor(upper) + 1, 0, ws).astype(np.int64)
@@ -187,5 +225,6 @@ def tet_section(
     rid = np.repeat(np.arange(len(rows)), m)
     cols = c0[rid] + (np.arange(m.sum()) - np.repeat(np.cumsum(m) - m, m))
     tet_local = pid[rid]
-    bary = A[tet_local] * cols[:, None] + B[tet_local] * rows[rid, None] + C[tet_local]
+    abc = np.stack([A, B, C], axis=1)[tet_local]  # one gather of (P, 3, 4), not three
+    bary = abc[:, 0] * cols[:, None] + abc[:, 1] * rows[rid, None] + abc[:, 2]
     return rows[rid] * ws + cols, sel[tet_local], bary
