@@ -6,6 +6,8 @@
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 from numpy.typing import NDArray
@@ -16,12 +18,14 @@ from algorithms.lup.refine import cross
 from algorithms.lup.result import Label, LupOptions
 
 __all__ = [
+    "LABEL_NAMES",
     "cap_is_seen",
     "end_side",
     "looks_end_on",
     "orient_axis",
     "project",
     "reclassify",
+    "reclassify_codes",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -44,10 +48,12 @@ def end_side(cap_px: FloatArray, line_px_mean: FloatArray, centre: FloatArray, u
     strip the cap's pixels lie at.
     """
     ahead = project(centre + 1e-3 * u0, K) - project(centre, K)
-    nrm = float(np.hypot(*ahead))
+    a0, a1 = ahead.tolist()
+    nrm = math.hypot(a0, a1)
     if not nrm > 0:
         return 0.0
-    return float((cap_px.mean(axis=0) - line_px_mean) @ ahead / nrm)
+    c0, c1 = (cap_px.sum(axis=0) / cap_px.shape[0] - line_px_mean).tolist()
+    return (c0 * a0 + c1 * a1) / nrm
 
 
 def looks_end_on(P: FloatArray, tol_px: float) -> bool:
@@ -74,26 +80,50 @@ def cap_is_seen(cap_px: FloatArray, tip: FloatArray, axis: FloatArray, m1: Float
     t1, t2 = project(tip + radius * m1, K), project(tip + radius * m2, K)
     ahead = project(tip + 1e-3 * axis, K) - project(tip, K)
     across = t2 - t1
-    width = float(np.linalg.norm(across))
-    if width < 1e-9 or not np.all(np.isfinite(ahead)):
+    width = math.hypot(*across.tolist())
+    h0, h1 = ahead.tolist()
+    if width < 1e-9 or not (math.isfinite(h0) and math.isfinite(h1)):
         return False
-    front = np.minimum((cap_px - t1) @ ahead, (cap_px - t2) @ ahead) > -1.0 * np.linalg.norm(
-        ahead)
-    spread = np.ptp(cap_px @ (across / width))
-    return bool(np.mean(front) >= 0.8 and spread >= coverage * width)
+    # (p - t) . ahead = p . ahead - t . ahead: one product for both tangency points.
+    pa = cap_px @ ahead
+    front = pa - max(float(t1 @ ahead), float(t2 @ ahead)) > -math.hypot(h0, h1)
+    c = cap_px @ (across / width)
+    spread = float(c.max() - c.min())
+    return bool(np.count_nonzero(front) / front.size >= 0.8 and spread >= coverage * width)
 
 
 def project(X: FloatArray, K: FloatArray) -> FloatArray:
     """Pinhole image (2,) of a point X (3,) of the cam frame."""
-    x = K @ X
-    return x[:2] / x[2]
+    (k00, k01, k02), (k10, k11, k12), (k20, k21, k22) = K.tolist()
+    x, y, z = X.tolist()
+    w = k20 * x + k21 * y + k22 * z
+    return np.array([(k00 * x + k01 * y + k02 * z) / w, (k10 * x + k11 * y + k12 * z) / w])
+
+
+# Integer label codes used inside the pipeline (string arrays cost more to fill and compare);
+# LABEL_NAMES[code] is the `Label` value.
+LABEL_NAMES = np.array([Label.OUTLIER.value, Label.LINE_PLUS.value, Label.LINE_MINUS.value,
+                        Label.CAP.value, Label.BACK.value], dtype="<U7")
+CODE_LINE_PLUS, CODE_LINE_MINUS, CODE_CAP, CODE_BACK = 1, 2, 3, 4
 
 
 def reclassify(P: FloatArray, hom: FloatArray, rays: FloatArray, K: FloatArray,
-                free: NDArray[np.bool_], lines: tuple[FloatArray, FloatArray],
-                first_is_plus: bool, tip: FloatArray, axis: FloatArray,
-                back: FloatArray | None, radius: float, focal: float, o: LupOptions
-                ) -> tuple[NDArray[np.str_], FloatArray, FloatArray, FloatArray, FloatArray] | None:
+               free: NDArray[np.bool_], lines: tuple[FloatArray, FloatArray],
+               first_is_plus: bool, tip: FloatArray, axis: FloatArray,
+               back: FloatArray | None, radius: float, focal: float, o: LupOptions
+               ) -> tuple[NDArray[np.str_], FloatArray, FloatArray, FloatArray, FloatArray] | None:
+    """`reclassify_codes` with the labels as `Label` strings."""
+    out = reclassify_codes(P, hom, rays, K, free, lines, first_is_plus, tip, axis, back, radius,
+                           focal, o)
+    return None if out is None else (LABEL_NAMES[out[0]], *out[1:])
+
+
+def reclassify_codes(P: FloatArray, hom: FloatArray, rays: FloatArray, K: FloatArray,
+                     free: NDArray[np.bool_], lines: tuple[FloatArray, FloatArray],
+                     first_is_plus: bool, tip: FloatArray, axis: FloatArray,
+                     back: FloatArray | None, radius: float, focal: float, o: LupOptions
+                     ) -> tuple[NDArray[np.int8], FloatArray, FloatArray, FloatArray,
+                                FloatArray] | None:
     """Split line and cap points at the lines' tangency points with the cap, then refit.
 
     A line's consensus set also takes the cap points within the threshold of its tangency
@@ -109,19 +139,21 @@ def reclassify(P: FloatArray, hom: FloatArray, rays: FloatArray, K: FloatArray,
         m_plus, m_minus = interpretation_normal(l_plus, K), interpretation_normal(l_minus, K)
         tip_px = project(tip, K)
         ahead = project(tip + 1e-3 * axis, K) - tip_px
-        if np.linalg.norm(ahead) < 1e-9:
+        if math.hypot(*ahead.tolist()) < 1e-9:
             return None
         res_p = np.abs(hom @ l_plus)
         res_m = np.abs(hom @ l_minus)
         res_c = np.abs(cap_residuals(rays, tip[None, :], radius)[0]) * focal
         near_plus = res_p <= res_m
-        t_plus = project(tip + radius * m_plus, K)
-        t_minus = project(tip + radius * m_minus, K)
-        beyond = np.where(near_plus, (P - t_plus) @ ahead, (P - t_minus) @ ahead) > 0
+        # (P - t) . ahead = P . ahead - t . ahead: one product of P for all tangency points.
+        pa = P @ ahead
+        t_plus = float(project(tip + radius * m_plus, K) @ ahead)
+        t_minus = float(project(tip + radius * m_minus, K) @ ahead)
+        beyond = pa > np.where(near_plus, t_plus, t_minus)
         if back is not None:
-            b_plus = project(back + radius * m_plus, K)
-            b_minus = project(back + radius * m_minus, K)
-            behind = np.where(near_plus, (P - b_plus) @ ahead, (P - b_minus) @ ahead) < 0
+            b_plus = float(project(back + radius * m_plus, K) @ ahead)
+            b_minus = float(project(back + radius * m_minus, K) @ ahead)
+            behind = pa < np.where(near_plus, b_plus, b_minus)
             res_b = np.abs(cap_residuals(rays, back[None, :], radius)[0]) * focal
             keep_back = free & behind & (res_b <= thr)
         else:
@@ -129,7 +161,8 @@ def reclassify(P: FloatArray, hom: FloatArray, rays: FloatArray, K: FloatArray,
         cap = free & ~keep_back & beyond & (res_c <= thr)
         lp = free & ~behind & ~beyond & near_plus & (res_p <= thr)
         lm = free & ~behind & ~beyond & ~near_plus & (res_m <= thr)
-        if min(lp.sum(), lm.sum()) < o.min_line_inliers or cap.sum() < o.min_cap_inliers:
+        if (min(np.count_nonzero(lp), np.count_nonzero(lm)) < o.min_line_inliers
+                or np.count_nonzero(cap) < o.min_cap_inliers):
             return None
         new_p, new_m = fit_line_tls(P[lp]), fit_line_tls(P[lm])
         if new_p is None or new_m is None:
@@ -141,13 +174,13 @@ def reclassify(P: FloatArray, hom: FloatArray, rays: FloatArray, K: FloatArray,
         if new_tip is None:
             return None
         u0 = cross(m_plus, m_minus)
-        u0 = u0 / np.linalg.norm(u0)
+        u0 = u0 / math.sqrt(u0 @ u0)
         tip, axis = new_tip, (u0 if u0 @ axis > 0 else -u0)
-    out = np.full(P.shape[0], Label.OUTLIER.value, dtype="<U7")
-    out[keep_back] = Label.BACK.value
-    out[lp] = Label.LINE_PLUS.value
-    out[lm] = Label.LINE_MINUS.value
-    out[cap] = Label.CAP.value
     if float(m_plus @ cross(axis, tip)) < 0:  # the refit swapped sides; keep the convention
         return None
+    out = np.zeros(P.shape[0], np.int8)  # LABEL_NAMES[0] = 'outlier'
+    out[keep_back] = CODE_BACK
+    out[lp] = CODE_LINE_PLUS
+    out[lm] = CODE_LINE_MINUS
+    out[cap] = CODE_CAP
     return out, tip, axis, m_plus, m_minus

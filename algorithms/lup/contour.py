@@ -60,15 +60,18 @@ def _empty(reason: str, num_blobs: int = 0, area: float = 0.0) -> MaskContour:
     return MaskContour(np.zeros((0, 2)), np.zeros(0, bool), num_blobs, area, reason)
 
 
+_ROT = np.array([1.0, -1.0])
+
+
 def _outward_normals(P: FloatArray, idx: NDArray[np.int64], k: int) -> FloatArray:
     """Unit outward normals at P[idx] of the closed polygon P, by central differences."""
-    n_pts = P.shape[0]
-    T = P[(idx + k) % n_pts] - P[(idx - k) % n_pts]
-    n = np.stack([T[:, 1], -T[:, 0]], axis=1)
-    nrm = np.sqrt((n * n).sum(1))[:, None]
-    n = n / np.where(nrm > 0, nrm, 1.0)
+    T = P.take(idx + k, axis=0, mode="wrap") - P.take(idx - k, axis=0, mode="wrap")
+    n = T[:, ::-1] * _ROT  # (T_v, -T_u)
+    nrm = np.sqrt(np.einsum("ij,ij->i", n, n))
+    n /= np.where(nrm > 0, nrm, 1.0)[:, None]
     # A simple closed curve's rotated tangents point all outwards or all inwards.
-    if np.sum(n * (P[idx] - P[idx].mean(axis=0))) < 0:
+    c = P[idx]
+    if np.vdot(n, c - c.mean(axis=0)) < 0:
         n = -n
     return n
 
@@ -132,8 +135,8 @@ def extract_contour(mask: NDArray, mode: ContourMode = ContourMode.EDGE_CORRECTE
     # Pixel area of a blob ~ polygon area through border centres + half its border length.
     areas = np.array([cv2.contourArea(c) + 0.5 * len(c) + 1.0 for c in contours])
     big = areas >= min_blob_area_px
-    nb = int(big.sum())
-    i = int(np.argmax(areas))
+    nb = int(np.count_nonzero(big))
+    i = int(areas.argmax())
     if areas[i] < min_area_px:
         return _empty("mask_too_small", nb, float(areas[i]))
     if nb > 1:
@@ -154,7 +157,10 @@ def extract_contour(mask: NDArray, mode: ContourMode = ContourMode.EDGE_CORRECTE
         if mode is ContourMode.SUBPIXEL and soft is not None:
             P = _subpixel_shift(P, n, soft)
         else:
-            P = P + 0.5 * np.abs(n).max(axis=1, keepdims=True) * n
+            a = np.abs(n)
+            shift = np.maximum(a[:, 0], a[:, 1])
+            shift *= 0.5
+            P = P + shift[:, None] * n
     return MaskContour(P, on_border, nb, float(areas[i]), None)
 
 

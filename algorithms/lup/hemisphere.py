@@ -12,6 +12,8 @@ half-angle of the silhouette cone of the tip sphere, sin(a) = r / |t|. Summing t
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -68,22 +70,36 @@ def fit_hemisphere_2pt(s1: FloatArray, s2: FloatArray, m_plus: FloatArray, m_min
 def fit_hemisphere_2pt_batch(s1: FloatArray, s2: FloatArray, m_plus: FloatArray,
                              m_minus: FloatArray, radius: float) -> FloatArray:
     """Algorithm 1 on (B, 3) pairs of rays at once; (B, 3) centres, NaN rows where invalid."""
-    a, b, c = s1 + m_plus, s1 + m_minus, s2 + m_plus  # the columns of Q, rows of Q^T
-    # Cramer's rule for Q^T t = 1: t = (b x c + c x a + a x b) / det, with det = a . (b x c);
-    # b x c + c x a + a x b = (b - a) x (c - a), and b - a = m- - m+, c - a = s2 - s1.
-    bc = _cross(b, c)
-    det = (a * bc).sum(-1)
-    ok = np.abs(det) > 1e-10
-    t = _cross(np.broadcast_to(m_minus - m_plus, s1.shape), s2 - s1)
-    t /= np.where(ok, det, 1.0)[:, None]
+    t, ok = _scaled_rays_2pt(s1 + m_plus, s2 - s1, m_minus - m_plus)
     t[~ok] = np.nan
     return centre_from_scaled_ray(t, radius)
 
 
-def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
-    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+def _scaled_rays_2pt(a: FloatArray, ds: FloatArray, dm: FloatArray
+                     ) -> tuple[FloatArray, NDArray[np.bool_]]:
+    # Cramer's rule for Q^T t = 1 with rows a = s1 + m+, b = s1 + m-, c = s2 + m+:
+    # t = (b x c + c x a + a x b) / det = (b - a) x (c - a) / det, with b - a = dm = m- - m+,
+    # c - a = ds = s2 - s1, and det = a . (b x c) = a . (dm x ds). dm is one vector, so
+    # dm x ds is one product with its cross-product matrix. Returns (B, 3) t and (B,) ok.
+    d0, d1, d2 = dm.tolist()
+    tu = ds @ np.array([[0.0, d2, -d1], [-d2, 0.0, d0], [d1, -d0, 0.0]])
+    det = np.einsum("ij,ij->i", a, tu)
+    ok = np.abs(det) > 1e-10
+    tu /= np.where(ok, det, 1.0)[:, None]
+    return tu, ok
+
+
+def _valid_centres(t: FloatArray, ok: NDArray[np.bool_], radius: float) -> FloatArray:
+    # `centre_from_scaled_ray` for the valid rows only (those of `ok` that give a cone): the
+    # RANSAC drops the others anyway, so no NaN rows are built.
+    n2 = np.einsum("ij,ij->i", t, t)
+    ok &= (n2 > (1.0 + 1e-15) ** 2) & (t[:, 2] > 0.0)
+    t, n2 = t[ok], n2[ok]
+    nt = np.sqrt(n2)
+    alpha = np.arcsin(1.0 - 1.0 / n2)
+    alpha *= 0.5
+    scale = radius / np.sin(alpha) / nt
+    return t * scale[:, None]
 
 
 def fit_hemisphere_npt(rays: FloatArray, m_plus: FloatArray, m_minus: FloatArray,
@@ -101,16 +117,72 @@ def fit_hemisphere_npt(rays: FloatArray, m_plus: FloatArray, m_minus: FloatArray
     """
     if rays.shape[0] < 2:
         return None
-    QT = np.concatenate([rays + m_plus, rays + m_minus], axis=0)
-    rhs = np.ones(QT.shape[0])
-    if weights is not None:
-        w = np.sqrt(np.concatenate([weights, weights]))
-        QT, rhs = QT * w[:, None], rhs * w
-    t, _, rank, _ = np.linalg.lstsq(QT, rhs, rcond=None)
-    if rank < 3:
+    # Normal equations of the stacked rows s_i + m+- (A t = Q 1 with A = Q Q^T), accumulated
+    # without stacking: A = 2 S + n_w (m+ m+^T + m- m-^T) + sum_i (s_i m^T + m s_i^T), m = m+ + m-.
+    # The 3x3 algebra is in Python floats, which is cheaper than numpy calls on (3,) arrays.
+    if weights is None:
+        sw, nw = rays.sum(axis=0).tolist(), float(rays.shape[0])
+        S = (rays.T @ rays).tolist()
+    else:
+        w = np.asarray(weights, np.float64)
+        sw, nw = (w @ rays).tolist(), float(w.sum())
+        S = ((rays.T * w) @ rays).tolist()
+    p, q = m_plus.tolist(), m_minus.tolist()
+    m = [p[0] + q[0], p[1] + q[1], p[2] + q[2]]
+    A = [[2.0 * S[i][j] + nw * (p[i] * p[j] + q[i] * q[j]) + sw[i] * m[j] + m[i] * sw[j]
+          for j in range(3)] for i in range(3)]
+    rhs = [2.0 * sw[i] + nw * m[i] for i in range(3)]
+    # Rank test on the eigenvalues of A (the squared singular values of Q^T): the smallest at
+    # the rounding floor of A, eps * rows * the largest, means rank < 3.
+    ev = _sym3_eigenvalues(A)
+    if not ev[2] > 0.0 or ev[0] <= (2 * rays.shape[0] * 2.3e-16) * ev[2]:
         return None
-    c = centre_from_scaled_ray(t, radius)
-    return None if np.isnan(c).any() else c
+    t = _solve3(A, rhs)
+    if t is None:
+        return None
+    # centre_from_scaled_ray for one t, in Python floats.
+    n2 = t[0] * t[0] + t[1] * t[1] + t[2] * t[2]
+    nt = math.sqrt(n2)
+    if not (math.isfinite(nt) and nt > 1.0 + 1e-15 and t[2] > 0.0):
+        return None
+    scale = radius / math.sin(0.5 * math.asin(1.0 - 1.0 / (nt * nt))) / nt
+    return np.array([scale * t[0], scale * t[1], scale * t[2]])
+
+
+def _solve3(A: list[list[float]], b: list[float]) -> list[float] | None:
+    """Cramer's rule for a 3x3 system in Python floats; None when singular."""
+    (a, b_, c), (d, e, f), (g, h, i) = A
+    c0, c1, c2 = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * c0 + b_ * c1 + c * c2
+    if det == 0.0 or not math.isfinite(det):
+        return None
+    x, y, z = b
+    return [(x * c0 + y * (c * h - b_ * i) + z * (b_ * f - c * e)) / det,
+            (x * c1 + y * (a * i - c * g) + z * (c * d - a * f)) / det,
+            (x * c2 + y * (b_ * g - a * h) + z * (a * e - b_ * d)) / det]
+
+
+def _sym3_eigenvalues(A: list[list[float]]) -> tuple[float, float, float]:
+    """Ascending eigenvalues of a symmetric 3x3 matrix (trigonometric closed form)."""
+    a, b, c = A[0][0], A[1][1], A[2][2]
+    d, e, f = A[0][1], A[0][2], A[1][2]
+    p1 = d * d + e * e + f * f
+    qm = (a + b + c) / 3.0
+    if p1 == 0.0:
+        lo, mid, hi = sorted((a, b, c))
+        return lo, mid, hi
+    p2 = (a - qm) ** 2 + (b - qm) ** 2 + (c - qm) ** 2 + 2.0 * p1
+    pp = math.sqrt(p2 / 6.0)
+    if pp == 0.0:
+        return qm, qm, qm
+    b00, b11, b22 = (a - qm) / pp, (b - qm) / pp, (c - qm) / pp
+    b01, b02, b12 = d / pp, e / pp, f / pp
+    detb = (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
+            + b02 * (b01 * b12 - b11 * b02))
+    phi = math.acos(max(-1.0, min(1.0, 0.5 * detb))) / 3.0
+    hi = qm + 2.0 * pp * math.cos(phi)
+    lo = qm + 2.0 * pp * math.cos(phi + 2.0 * math.pi / 3.0)
+    return lo, 3.0 * qm - hi - lo, hi
 
 
 def cap_residuals(rays: FloatArray, centres: FloatArray, radius: float) -> FloatArray:
@@ -124,10 +196,15 @@ def cap_residuals(rays: FloatArray, centres: FloatArray, radius: float) -> Float
     Returns:
         (M, N): angle(ray, centre) - asin(radius / |centre|); positive outside the silhouette.
     """
-    d = np.sqrt((centres * centres).sum(1))
+    d = np.sqrt(np.einsum("ij,ij->i", centres, centres))
     cosang = (centres / d[:, None]) @ rays.T
+    # np.clip's Python wrapper costs more than the work here: clip with the ufuncs in place.
+    np.minimum(cosang, 1.0, out=cosang)
+    np.maximum(cosang, -1.0, out=cosang)
     # arccos is accurate to ~eps/sin(angle), 1e-14 rad at the > 0.5 deg cones of a visible cap.
-    return np.arccos(np.clip(cosang, -1.0, 1.0)) - np.arcsin(np.clip(radius / d, 0.0, 1.0))[:, None]
+    out = np.arccos(cosang, out=cosang)
+    out -= np.arcsin(np.minimum(radius / d, 1.0))[:, None]
+    return out
 
 
 class HemisphereEstimator:
@@ -143,15 +220,17 @@ class HemisphereEstimator:
         if rays.ndim != 2 or rays.shape[1] != 3:
             raise ValueError(f"rays must be (N, 3), got {rays.shape}")
         self.rays, self.m_plus, self.m_minus, self.radius = rays, m_plus, m_minus, radius
+        self._rays_plus = rays + m_plus
+        self._dm = m_minus - m_plus
 
     @property
     def num_data(self) -> int:
         return self.rays.shape[0]
 
     def generate(self, samples: NDArray[np.int64]) -> FloatArray:
-        c = fit_hemisphere_2pt_batch(self.rays[samples[:, 0]], self.rays[samples[:, 1]],
-                                     self.m_plus, self.m_minus, self.radius)
-        return c[~np.isnan(c).any(axis=1)]
+        i, j = samples[:, 0], samples[:, 1]
+        t, ok = _scaled_rays_2pt(self._rays_plus[i], self.rays[j] - self.rays[i], self._dm)
+        return _valid_centres(t, ok, self.radius)
 
     def residuals(self, models: FloatArray) -> FloatArray:
         return np.abs(cap_residuals(self.rays, models, self.radius))

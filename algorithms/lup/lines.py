@@ -4,6 +4,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -25,15 +27,16 @@ def fit_line_tls(points: FloatArray) -> FloatArray | None:
     """
     if points.shape[0] < 2:
         return None
-    mu = points.mean(axis=0)
+    mu = points.sum(axis=0) / points.shape[0]  # = points.mean(axis=0), without its overhead
     d = points - mu
-    sxx, syy, sxy = float(d[:, 0] @ d[:, 0]), float(d[:, 1] @ d[:, 1]), float(d[:, 0] @ d[:, 1])
+    (sxx, sxy), (_, syy) = (d.T @ d).tolist()
     if sxx + syy <= 1e-18:
         return None
     # Principal direction of the 2x2 scatter in closed form; the normal is perpendicular.
-    phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-    n = np.array([-np.sin(phi), np.cos(phi)])
-    return np.array([n[0], n[1], -(n @ mu)])
+    phi = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    n0, n1 = -math.sin(phi), math.cos(phi)
+    mu0, mu1 = mu.tolist()
+    return np.array([n0, n1, -(n0 * mu0 + n1 * mu1)])
 
 
 def interpretation_normal(line: FloatArray, K: FloatArray) -> FloatArray:
@@ -43,14 +46,15 @@ def interpretation_normal(line: FloatArray, K: FloatArray) -> FloatArray:
     that projects to (u, v), so outward image lines give outward plane normals.
     """
     m = K.T @ line
-    return m / np.linalg.norm(m)
+    return m / math.sqrt(m @ m)
 
 
 def line_extent(line: FloatArray, points: FloatArray) -> float:
     """Length (pixels) of the projection of (N, 2) points onto the line direction."""
     if points.shape[0] == 0:
         return 0.0
-    t = points @ np.array([-line[1], line[0]])
+    a, b = line[:2].tolist()
+    t = points @ np.array([-b, a])
     return float(t.max() - t.min())
 
 
@@ -59,12 +63,17 @@ class LineEstimator:
 
     sample_size = 2
 
-    def __init__(self, points: FloatArray) -> None:
-        """Args: points: (N, 2) undistorted pixels."""
+    def __init__(self, points: FloatArray, hom: FloatArray | None = None) -> None:
+        """Args: points: (N, 2) undistorted pixels; hom: optional (N, 3) [points, 1] (saves
+        building it again)."""
         if points.ndim != 2 or points.shape[1] != 2:
             raise ValueError(f"points must be (N, 2), got {points.shape}")
         self.points = points
-        self._hom = np.column_stack([points, np.ones(points.shape[0])])
+        if hom is None:
+            hom = np.column_stack([points, np.ones(points.shape[0])])
+        elif hom.shape != (points.shape[0], 3):
+            raise ValueError(f"hom must be (N, 3), got {hom.shape}")
+        self._hom_t = np.ascontiguousarray(hom.T)
 
     @property
     def num_data(self) -> int:
@@ -83,7 +92,8 @@ class LineEstimator:
         return out if ok.all() else out[ok]
 
     def residuals(self, models: FloatArray) -> FloatArray:
-        return np.abs(models @ self._hom.T)
+        out = models @ self._hom_t
+        return np.abs(out, out=out)
 
     def refine(self, model: FloatArray, inliers: NDArray[np.bool_]) -> FloatArray | None:
         line = fit_line_tls(self.points[inliers])

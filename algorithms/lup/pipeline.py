@@ -5,16 +5,24 @@
 
 from __future__ import annotations
 
+import functools
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
 from algorithms.lup.classify import (
+    CODE_BACK,
+    CODE_CAP,
+    CODE_LINE_MINUS,
+    CODE_LINE_PLUS,
+    LABEL_NAMES,
     cap_is_seen,
     end_side,
     looks_end_on,
     orient_axis,
     project,
-    reclassify,
+    reclassify_codes,
 )
 from algorithms.lup.contour import extract_contour, undistort_pixels
 from algorithms.lup.hemisphere import HemisphereEstimator, fit_hemisphere_npt
@@ -58,14 +66,39 @@ def _check_camera(K: object, dist: object | None, radius: float
     return Ka, d, ""
 
 
-def _rays(px: FloatArray, K: FloatArray) -> FloatArray:
-    r = np.column_stack([px, np.ones(px.shape[0])]) @ np.linalg.inv(K).T
-    return r / np.linalg.norm(r, axis=1, keepdims=True)
+def _rays(hom: FloatArray, K: FloatArray) -> FloatArray:
+    """Unit rays (N, 3) of homogeneous undistorted pixels (N, 3)."""
+    (fx, sk, cx), (k10, fy, cy), (_, _, k22) = K.tolist()
+    if k10 == 0.0 and k22 == 1.0:
+        # The usual upper-triangular K (row 3 is checked on entry): K^-1 in closed form.
+        Kinv_T = np.array([[1.0 / fx, 0.0, 0.0], [-sk / (fx * fy), 1.0 / fy, 0.0],
+                           [(sk * cy - cx * fy) / (fx * fy), -cy / fy, 1.0]])
+    else:
+        Kinv_T = np.linalg.inv(K).T
+    r = hom @ Kinv_T
+    return r / np.sqrt(np.einsum("ij,ij->i", r, r))[:, None]
+
+
+_DEFAULT_OPTIONS = LupOptions()  # frozen: one instance serves every call without options
+
+# Code -> refinement kind: +1 line+, -1 line-, 0 cap (outliers and back are not used).
+_KIND = np.array([0, 1, -1, 0, 0], dtype=np.int8)
+
+
+def _dist2(a: FloatArray, b: FloatArray) -> float:
+    """Distance between two (2,) pixels."""
+    (a0, a1), (b0, b1) = a.tolist(), b.tolist()
+    return math.hypot(a0 - b0, a1 - b1)
 
 
 def _ropts(thr: float, o: LupOptions) -> RansacOptions:
-    return RansacOptions(threshold=thr, confidence=o.ransac_confidence,
-                         max_iterations=o.max_ransac_iterations)
+    return _ransac_options(float(thr), float(o.ransac_confidence), int(o.max_ransac_iterations))
+
+
+@functools.lru_cache(maxsize=32)
+def _ransac_options(thr: float, confidence: float, max_iterations: int) -> RansacOptions:
+    # Frozen and validated on construction: build each distinct one once.
+    return RansacOptions(threshold=thr, confidence=confidence, max_iterations=max_iterations)
 
 
 def estimate_pose_from_contour(points: object, K: object, dist: object | None = None,
@@ -89,7 +122,7 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
     Returns:
         LupResult; ok=False with a reason for degenerate input, never an exception.
     """
-    o = options or LupOptions()
+    o = options or _DEFAULT_OPTIONS
     rng = rng if rng is not None else np.random.default_rng(o.seed)
     K, d, why = _check_camera(K, dist, float(radius))
     if why:
@@ -115,8 +148,10 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
     n = P.shape[0]
     free = np.ones(n, bool) if on_border is None else ~np.asarray(on_border, bool).reshape(n)
     valid = free.copy()
-    labels = np.full(n, Label.OUTLIER.value, dtype="<U7")
-    hom = np.column_stack([P, np.ones(n)])
+    codes = np.zeros(n, np.int8)  # indices into LABEL_NAMES, 0 = 'outlier'
+    hom = np.empty((n, 3))
+    hom[:, :2] = P
+    hom[:, 2] = 1.0
 
     # Lines 3-6: two RANSAC lines, each consensus set removed before the next.
     lines, sets = [], []
@@ -124,26 +159,28 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
         idx = np.flatnonzero(free)
         if idx.size < o.min_line_inliers:
             return _fail("no_cylinder_lines", P)
-        res = ransac(LineEstimator(P[idx]), _ropts(o.line_threshold_px, o), rng)
-        if res is None or res.inliers.sum() < o.min_line_inliers:
+        res = ransac(LineEstimator(P[idx], hom[idx]), _ropts(o.line_threshold_px, o), rng)
+        if res is None or np.count_nonzero(res.inliers) < o.min_line_inliers:
             return _fail("no_cylinder_lines", P)
         members = idx[res.inliers]
         lines.append(res.model)
         sets.append(members)
         free[members] = False
     # Line 7: outward orientation, the other line's points on the inner (negative) side.
-    for a, b in ((0, 1), (1, 0)):
-        if np.mean(hom[sets[b]] @ lines[a]) > 0:
-            lines[a] = -lines[a]
+    # Signed distances of each line's points to the other line, computed once.
+    other = [hom[sets[1]] @ lines[0], hom[sets[0]] @ lines[1]]
+    for a in (0, 1):
+        if other[a].sum() > 0:
+            lines[a], other[a] = -lines[a], -other[a]
     ext = [line_extent(lines[i], P[sets[i]]) for i in range(2)]
-    sep = [-np.mean(hom[sets[b]] @ lines[a]) for a, b in ((0, 1), (1, 0))]
+    sep = [-float(o_.sum()) / o_.size for o_ in other]
     # Seen end-on the outline is nearly an ellipse: the "lines" are short chords, shorter
     # than the strip is wide.
     if min(ext) < max(o.min_line_length_px, o.min_line_to_width * max(sep)):
         return _fail("end_on_view", P)
     if min(sep) < o.min_line_separation_px:
         return _fail("lines_coincide", P)
-    inside = [np.mean(hom[sets[b]] @ lines[a] < 0) for a, b in ((0, 1), (1, 0))]
+    inside = [np.count_nonzero(o_ < 0) / o_.size for o_ in other]
     cosang = abs(float(lines[0][:2] @ lines[1][:2]))
     if min(inside) < 0.9 or cosang < np.cos(np.deg2rad(o.max_line_angle_deg)):
         if looks_end_on(P[valid], o.line_threshold_px):
@@ -151,9 +188,10 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
         return _fail("lines_inconsistent" if min(inside) < 0.9 else "lines_not_a_cylinder", P)
     m1, m2 = interpretation_normal(lines[0], K), interpretation_normal(lines[1], K)
     u0 = cross(m1, m2)
-    if np.linalg.norm(u0) < 1e-9:
+    nu = math.sqrt(u0 @ u0)
+    if nu < 1e-9:
         return _fail("lines_coincide", P)
-    u0 /= np.linalg.norm(u0)
+    u0 /= nu
 
     # Line 8: points outside the strip between the lines cannot be on the cap.
     tol = o.outside_tolerance_px
@@ -161,10 +199,11 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
     idx = np.flatnonzero(cand)
     if idx.size < o.min_cap_inliers:
         return _fail("cap_not_visible", P)
-    rays = _rays(P, K)
+    rays = _rays(hom, K)
     focal = float(np.sqrt(K[0, 0] * K[1, 1]))
 
-    line_px_mean = P[np.concatenate(sets)].mean(axis=0)
+    in_lines = np.concatenate(sets)
+    line_px_mean = P[in_lines].sum(axis=0) / in_lines.size
 
     # Line 9: RANSAC on Algorithm 1 with the LS refinement of Eq. 3.5.
     caps = []
@@ -173,7 +212,7 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
             break
         est = HemisphereEstimator(rays[idx], m1, m2, float(radius))
         res = ransac(est, _ropts(o.cap_threshold_px / focal, o), rng)
-        if res is None or res.inliers.sum() < o.min_cap_inliers:
+        if res is None or np.count_nonzero(res.inliers) < o.min_cap_inliers:
             break
         members = idx[res.inliers]
         side = end_side(P[members], line_px_mean, res.model, u0, K)
@@ -183,21 +222,21 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
         return _fail("cap_not_visible", P)
     tip, cap_set, side = caps[0]
     back_set, back_centre = None, None
-    if len(caps) == 2 and caps[1][2] * side < 0:
+    hint = None
+    if back_hint_px is not None:
         hint = undistort_pixels(np.asarray(back_hint_px, np.float64).reshape(1, 2), K, d)[0]
-        d0 = np.linalg.norm(project(caps[0][0], K) - hint)
-        d1 = np.linalg.norm(project(caps[1][0], K) - hint)
+    if len(caps) == 2 and caps[1][2] * side < 0 and hint is not None:
+        d0 = _dist2(project(caps[0][0], K), hint)
+        d1 = _dist2(project(caps[1][0], K), hint)
         if d1 > d0:
             tip, cap_set, side = caps[1]
             back_set, back_centre = caps[0][1], caps[0][0]
         else:
             back_set, back_centre = caps[1][1], caps[1][0]
-    if back_hint_px is not None:
+    if hint is not None:
         # The tip must be the end away from the articulation: a lone cap next to the hint is the
         # back of the head with the tip out of view.
-        hint = undistort_pixels(np.asarray(back_hint_px, np.float64).reshape(1, 2), K, d)[0]
-        mid = line_px_mean
-        if np.linalg.norm(project(tip, K) - hint) <= np.linalg.norm(mid - hint):
+        if _dist2(project(tip, K), hint) <= _dist2(line_px_mean, hint):
             return _fail("cap_not_visible", P)
     if abs(side) < 0.5 * o.min_line_length_px:
         return _fail("end_on_view", P)
@@ -208,31 +247,29 @@ def estimate_pose_from_contour(points: object, K: object, dist: object | None = 
     axis = u0 if side > 0 else -u0
     mp_first = float(m1 @ cross(axis, tip)) > 0
     m_plus, m_minus = (m1, m2) if mp_first else (m2, m1)
-    labels[sets[0]] = Label.LINE_PLUS.value if mp_first else Label.LINE_MINUS.value
-    labels[sets[1]] = Label.LINE_MINUS.value if mp_first else Label.LINE_PLUS.value
-    labels[cap_set] = Label.CAP.value
+    codes[sets[0]] = CODE_LINE_PLUS if mp_first else CODE_LINE_MINUS
+    codes[sets[1]] = CODE_LINE_MINUS if mp_first else CODE_LINE_PLUS
+    codes[cap_set] = CODE_CAP
     if back_set is not None:
-        labels[back_set] = Label.BACK.value
+        codes[back_set] = CODE_BACK
     if not (np.isfinite(tip).all() and tip[2] > 0):
         return _fail("cap_not_visible", P)
 
     if o.reclassify_rounds:
-        out = reclassify(P, hom, rays, K, valid, (lines[0], lines[1]), mp_first, tip, axis,
-                          back_centre, float(radius), focal, o)
+        out = reclassify_codes(P, hom, rays, K, valid, (lines[0], lines[1]), mp_first, tip,
+                               axis, back_centre, float(radius), focal, o)
         if out is not None:
-            labels, tip, axis, m_plus, m_minus = out
+            codes, tip, axis, m_plus, m_minus = out
 
-    kind = np.zeros(n, np.int8)
-    kind[labels == Label.LINE_PLUS.value] = 1
-    kind[labels == Label.LINE_MINUS.value] = -1
-    used = (labels == Label.LINE_PLUS.value) | (labels == Label.LINE_MINUS.value) | (
-        labels == Label.CAP.value)
-    ref = refine_pose(rays[used], kind[used], tip, axis, float(radius), focal, o.huber_px,
+    used = (codes >= CODE_LINE_PLUS) & (codes <= CODE_CAP)
+    kind = _KIND[codes[used]]
+    ref = refine_pose(rays[used], kind, tip, axis, float(radius), focal, o.huber_px,
                       o.refine_iterations if o.refine else 0)
     tip_f, axis_f = (ref.tip, ref.axis) if o.refine else (tip, axis)
     if not (np.isfinite(tip_f).all() and tip_f[2] > 0 and np.isfinite(axis_f).all()):
         return _fail("refinement_diverged", P)
-    return LupResult(ok=True, reason="", tip=tip_f, axis=axis_f, cov=ref.cov, labels=labels,
+    return LupResult(ok=True, reason="", tip=tip_f, axis=axis_f, cov=ref.cov,
+                     labels=LABEL_NAMES[codes],
                      contour=P, tip_ransac=tip, axis_ransac=axis, m_plus=m_plus,
                      m_minus=m_minus, rms_px=ref.rms_px)
 
@@ -257,7 +294,7 @@ def estimate_pose(mask: object, K: object, dist: object | None = None, radius: f
     Returns:
         LupResult; `contour` holds the undistorted contour points, border points 'outlier'.
     """
-    o = options or LupOptions()
+    o = options or _DEFAULT_OPTIONS
     K_, _, why = _check_camera(K, dist, float(radius))
     if why:
         return _fail(why)

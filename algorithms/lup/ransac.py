@@ -9,6 +9,7 @@ with a single (M, N) residual evaluation.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -112,9 +113,12 @@ def draw_samples(n: int, k: int, batch: int, rng: np.random.Generator) -> NDArra
     if k == 1:
         return rng.integers(n, size=(batch, 1))
     if k == 2:
-        i = rng.integers(n, size=batch)
-        j = (i + rng.integers(1, n, size=batch)) % n
-        return np.stack([i, j], axis=1)
+        out = np.empty((batch, 2), dtype=np.int64)
+        i, j = out[:, 0], out[:, 1]
+        i[:] = rng.integers(n, size=batch)
+        np.add(i, rng.integers(1, n, size=batch), out=j)
+        j %= n
+        return out
     out = rng.integers(n, size=(batch, k))
     while True:
         srt = np.sort(out, axis=1)
@@ -130,7 +134,7 @@ def _needed(inlier_ratio: float, k: int, confidence: float, cap: int) -> int:
         return 0
     if w <= 0.0:
         return cap
-    return int(min(cap, np.ceil(np.log1p(-confidence) / np.log1p(-w))))
+    return int(min(cap, math.ceil(math.log1p(-confidence) / math.log1p(-w))))
 
 
 def ransac(est: Estimator, options: RansacOptions,
@@ -151,8 +155,10 @@ def ransac(est: Estimator, options: RansacOptions,
     best_model: NDArray[np.float64] | None = None
     best_inl: NDArray[np.bool_] | None = None
     best_score = -np.inf
+    best_count = -1
     drawn = 0
     needed = options.max_iterations
+    count_type = np.uint16 if n < 65536 else np.int64
     while drawn < max(needed, options.min_iterations) and drawn < options.max_iterations:
         b = min(options.batch_size, options.max_iterations - drawn)
         drawn += b
@@ -161,32 +167,43 @@ def ransac(est: Estimator, options: RansacOptions,
             continue
         res = est.residuals(models)
         inl = res < thr
-        counts = np.count_nonzero(inl, axis=1)
-        top = np.flatnonzero(counts == counts.max())
+        # Summing the bytes of the bool matrix into uint16 is 3x faster than bool.sum (exact
+        # while the counts fit).
+        counts = inl.view(np.uint8).sum(axis=1, dtype=count_type)
+        cmax = int(counts.max())
+        # The MSAC term lies in [0, 0.999): a smaller consensus set can never win.
+        if cmax < best_count:
+            continue
+        top = np.flatnonzero(counts == cmax)
         # The MSAC cost only for the rows that tie on the consensus size: cheap.
         rt = res[top]
-        score = counts[top] - tie * np.minimum(rt * rt, thr2).sum(axis=1)
+        rt *= rt
+        np.minimum(rt, thr2, out=rt)
+        score = cmax - tie * rt.sum(axis=1)
         jj = int(np.argmax(score))
-        j = int(top[jj])
-        if score[jj] > best_score:
-            best_score, best_model, best_inl = float(score[jj]), models[j], inl[j]
-            needed = _needed(int(counts[j]) / n, k, options.confidence, options.max_iterations)
+        s_j = float(score[jj])
+        if s_j > best_score:
+            j = int(top[jj])
+            best_score, best_model, best_inl, best_count = s_j, models[j], inl[j], cmax
+            needed = _needed(cmax / n, k, options.confidence, options.max_iterations)
     if best_model is None or best_inl is None:
         return None
     inliers = best_inl
+    n_inl = best_count
     model, refined = best_model, False
     for _ in range(options.refine_rounds):
-        if inliers.sum() < k:
+        if n_inl < k:
             break
         cand = est.refine(model, inliers)
         if cand is None:
             break
         cand_inl = est.residuals(cand[None, :])[0] < thr
-        if cand_inl.sum() < inliers.sum():
+        n_cand = int(np.count_nonzero(cand_inl))
+        if n_cand < n_inl:
             break
         model, refined = cand, True
-        if np.array_equal(cand_inl, inliers):
+        if n_cand == n_inl and (cand_inl == inliers).all():
             break
-        inliers = cand_inl
+        inliers, n_inl = cand_inl, n_cand
     return RansacResult(model=np.asarray(model, dtype=np.float64), inliers=inliers,
                         num_samples=drawn, refined=refined)

@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,7 +32,7 @@ _BIG = 1.0  # residual (rad) when the pose admits no tangent planes; far beyond 
 def axis_frame(tip: FloatArray, axis: FloatArray) -> tuple[FloatArray, FloatArray]:
     """(m, v) of thesis Sec. 2.4.1: m = unit(tip x axis), v = axis x m."""
     m = cross(tip, axis)
-    m = m / np.linalg.norm(m)
+    m = m / math.sqrt(m @ m)
     return m, cross(axis, m)
 
 
@@ -45,6 +46,10 @@ def perturb_axis(axis: FloatArray, m: FloatArray, v: FloatArray, w_m: float,
 
 def cross(a: FloatArray, b: FloatArray) -> FloatArray:
     """Cross product over the last axis; np.cross's generality costs ~10 us a call."""
+    if a.ndim == 1 and b.ndim == 1:  # Python floats: one numpy call instead of ten
+        a0, a1, a2 = a.tolist()
+        b0, b1, b2 = b.tolist()
+        return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
     return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
                      a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
@@ -117,28 +122,105 @@ def _residuals_sorted(X: FloatArray, rays: FloatArray, n1: int, n2: int, radius:
 
 
 _STEPS = np.array([1e-7, 1e-7, 1e-7, 1e-6, 1e-6])
-_PROBE = np.vstack([np.zeros(5), np.diag(_STEPS)])
+_ZERO2 = np.zeros(2)
+_STEP_T, _STEP_W = float(_STEPS[0]), float(_STEPS[3])
+_INV_STEPS = 1.0 / _STEPS
 
 
-def _residuals_and_jacobian(x: FloatArray, args: tuple) -> tuple[FloatArray, FloatArray]:
-    # One batched evaluation at x and its five forward-difference neighbours; args are those
-    # of _residuals_sorted after X.
-    R = _residuals_sorted(x[None, :] + _PROBE, *args)
-    return R[0], ((R[1:] - R[0][None, :]) / _STEPS[:, None]).T
+def _tangent_planes_py(t: tuple[float, float, float], a: tuple[float, float, float],
+                       radius: float) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
+    # `tangent_planes_batch` for one pose in Python floats: a numpy call on a (3,) array costs
+    # as much as the whole scalar computation.
+    ta = t[0] * a[0] + t[1] * a[1] + t[2] * a[2]
+    c0, c1, c2 = t[0] - ta * a[0], t[1] - ta * a[1], t[2] - ta * a[2]
+    rho = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+    if not rho > radius * (1.0 + 1e-12):
+        return None
+    c0, c1, c2 = c0 / rho, c1 / rho, c2 / rho
+    s0, s1, s2 = a[1] * c2 - a[2] * c1, a[2] * c0 - a[0] * c2, a[0] * c1 - a[1] * c0
+    q = radius / rho
+    b = math.sqrt(1.0 - q * q)
+    return ((-q * c0 + b * s0, -q * c1 + b * s1, -q * c2 + b * s2),
+            (-q * c0 - b * s0, -q * c1 - b * s1, -q * c2 - b * s2))
 
 
-def _sorted_args(rays: FloatArray, kind: NDArray[np.int8], radius: float,
-                 frame: tuple[FloatArray, FloatArray, FloatArray]
-                 ) -> tuple[tuple, NDArray[np.intp]]:
-    order = np.argsort(_RANK[kind + 1], kind="stable")
-    n1, n2 = int(np.count_nonzero(kind == 1)), int(np.count_nonzero(kind == -1))
-    return (rays[order], n1, n2, radius, frame), order
+class _Problem:
+    """The refinement's data sorted once into [line+ (n1), line- (n2), cap] blocks, with the
+    residuals and their forward-difference Jacobian at a pose x = [tip, w_m, w_v] relative to
+    `frame` = (axis0, m0, v0)."""
+
+    __slots__ = ("cap", "frame", "k", "line_m", "line_p", "n", "radius")
+
+    def __init__(self, rays: FloatArray, kind: NDArray[np.int8], radius: float,
+                 frame: tuple[FloatArray, FloatArray, FloatArray]) -> None:
+        # Transposed, (3, n_block), so that residuals of all probes are one (6, N) product.
+        self.line_p = np.ascontiguousarray(rays[kind == 1].T)
+        self.line_m = np.ascontiguousarray(rays[kind == -1].T)
+        self.cap = np.ascontiguousarray(rays[kind == 0].T)
+        self.k = self.line_p.shape[1] + self.line_m.shape[1]
+        self.n = rays.shape[0]
+        self.radius = float(radius)
+        self.set_frame(frame)
+
+    def set_frame(self, frame: tuple[FloatArray, FloatArray, FloatArray]) -> None:
+        self.frame = tuple(tuple(float(c) for c in f) for f in frame)
+
+    def order(self, kind: NDArray[np.int8]) -> NDArray[np.intp]:
+        """Indices of the original rays in the sorted order."""
+        return np.argsort(_RANK[kind + 1], kind="stable")
+
+    def evaluate(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """(N,) residuals (rad) at x and the (5, N) transposed Jacobian, in the sorted order."""
+        (a0, a1, a2), (m0, m1, m2), (v0, v1, v2) = self.frame
+        t0, t1, t2, wm, wv = x.tolist()
+        h, st = _STEP_T, _STEP_W
+        # The probes x and x + step e_i, as in a forward difference: four tips on the axis of
+        # x, then x's tip on the two rotated axes.
+        axes = []
+        for w_m, w_v in ((wm, wv), (wm + st, wv), (wm, wv + st)):
+            b0 = a0 - w_m * v0 + w_v * m0
+            b1 = a1 - w_m * v1 + w_v * m1
+            b2 = a2 - w_m * v2 + w_v * m2
+            nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
+            axes.append((b0 / nb, b1 / nb, b2 / nb))
+        ax0 = axes[0]
+        tips = ((t0, t1, t2), (t0 + h, t1, t2), (t0, t1 + h, t2), (t0, t1, t2 + h))
+        probes = (*zip(tips, (ax0,) * 4, strict=True), (tips[0], axes[1]), (tips[0], axes[2]))
+        n, k, r = self.n, self.k, self.radius
+        R = np.empty((6, n))
+        mps, mms, bad = [], [], []
+        zero = (0.0, 0.0, 0.0)
+        for j, (t, a) in enumerate(probes):
+            planes = _tangent_planes_py(t, a, r)
+            if planes is None:
+                bad.append(j)
+                planes = (zero, zero)
+            mps.append(planes[0])
+            mms.append(planes[1])
+        n1 = self.line_p.shape[1]
+        R[:, :n1] = np.array(mps) @ self.line_p
+        R[:, n1:k] = np.array(mms) @ self.line_m
+        if bad:
+            R[bad, :k] = _BIG
+        if n > k:
+            C = np.array(tips[:4])
+            d = np.sqrt(np.einsum("ij,ij->i", C, C))
+            cosang = (C / d[:, None]) @ self.cap
+            np.minimum(cosang, 1.0, out=cosang)
+            np.maximum(cosang, -1.0, out=cosang)
+            cap = R[:, k:]
+            np.subtract(np.arccos(cosang), np.arcsin(np.minimum(r / d, 1.0))[:, None],
+                        out=cap[:4])
+            cap[4:] = cap[0]
+        JT = R[1:] - R[0]
+        JT *= _INV_STEPS[:, None]
+        return R[0], JT
 
 
 def silhouette_jacobian(tip: FloatArray, axis: FloatArray, rays: FloatArray,
                         kind: NDArray[np.int8], radius: float
                         ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Jacobian of `silhouette_residuals` at (tip, axis).
+    """Jacobian of `silhouette_residuals` at (tip, axis), by forward differences.
 
     Returns:
         (J, m, v): J is (N, 5), rad per [m, m, m, rad, rad] of [tip, w_m, w_v]; (m, v) the
@@ -146,9 +228,9 @@ def silhouette_jacobian(tip: FloatArray, axis: FloatArray, rays: FloatArray,
     """
     axis = axis / np.linalg.norm(axis)
     m, v = axis_frame(tip, axis)
-    args, order = _sorted_args(rays, kind, radius, (axis, m, v))
+    prob = _Problem(rays, kind, radius, (axis, m, v))
     J = np.empty((rays.shape[0], 5))
-    J[order] = _residuals_and_jacobian(np.r_[tip, 0.0, 0.0], args)[1]
+    J[prob.order(kind)] = prob.evaluate(np.r_[tip, 0.0, 0.0])[1].T
     return J, m, v
 
 
@@ -175,8 +257,8 @@ class RefinedPose:
 
 
 def _huber_weights(r_px: FloatArray, k: float) -> FloatArray:
-    a = np.abs(r_px)
-    return np.where(a <= k, 1.0, k / np.maximum(a, 1e-300))
+    # k / max(|r|, k): exactly 1 inside the Huber scale, k / |r| outside.
+    return k / np.maximum(np.abs(r_px), k)
 
 
 def refine_pose(rays: FloatArray, kind: NDArray[np.int8], tip0: FloatArray, axis0: FloatArray,
@@ -197,50 +279,65 @@ def refine_pose(rays: FloatArray, kind: NDArray[np.int8], tip0: FloatArray, axis
         RefinedPose; the covariance is s^2 (J^T W J)^-1 with s^2 the weighted residual variance
         (N - 5 degrees of freedom), i.e. it is scaled by the observed residuals.
     """
-    tip, axis = tip0.astype(np.float64).copy(), axis0 / np.linalg.norm(axis0)
+    tip = np.array(tip0, dtype=np.float64)
+    axis = axis0 / math.sqrt(axis0 @ axis0)
     m, v = axis_frame(tip, axis)
     # The order of the residuals is irrelevant to the fit: sort once into contiguous blocks.
-    args, _ = _sorted_args(rays, kind, radius, (axis, m, v))
-    x = np.r_[tip, 0.0, 0.0]
-    r, J = _residuals_and_jacobian(x, args)
-    w = _huber_weights(r * focal_px, huber_px)
-    cost = float(np.sum(w * r * r))
+    prob = _Problem(rays, kind, radius, (axis, m, v))
+    kh = huber_px / focal_px  # the Huber scale in radians
+    x = np.concatenate((tip, _ZERO2))
+    r, JT = prob.evaluate(x)
+    w = _huber_weights(r, kh)
+    cost = float((w * r) @ r)
     iterations, lam = 0, 1e-3
+    eye = np.eye(5)
     for _ in range(max_iterations):
         iterations += 1
-        JW = J * w[:, None]
-        A, g = JW.T @ J, JW.T @ r
-        improved = False
-        dx = np.zeros(5)
+        JW = JT * w
+        A, g = JW @ JT.T, JW @ r
+        improved = converged = False
+        dA = A * eye
+        dA += 1e-30 * eye
         for _ in range(6):
             try:
-                dx = -np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-30), g)
+                dx = -np.linalg.solve(A + lam * dA, g)
             except np.linalg.LinAlgError:
                 break
-            rn, Jn = _residuals_and_jacobian(x + dx, args)
-            wn = _huber_weights(rn * focal_px, huber_px)
-            cn = float(np.sum(wn * rn * rn))
+            if np.abs(dx[:3]).max() < 1e-6 and np.abs(dx[3:]).max() < 1e-5:
+                # Converged: take the last (sub-micrometre) step without evaluating there; the
+                # residuals and Jacobian of the previous point serve for the covariance.
+                x, improved, converged = x + dx, True, True
+                break
+            rn, JTn = prob.evaluate(x + dx)
+            wn = _huber_weights(rn, kh)
+            cn = float((wn * rn) @ rn)
             if cn <= cost:
-                x, r, J, w, cost, improved = x + dx, rn, Jn, wn, cn, True
+                x, r, JT, w, cost, improved = x + dx, rn, JTn, wn, cn, True
                 lam = max(lam * 0.3, 1e-9)
                 break
             lam *= 10.0
-        if not improved or (np.abs(dx[:3]).max() < 1e-6 and np.abs(dx[3:]).max() < 1e-5):
+        if not improved or converged:
             break
-    tip = x[:3].copy()
+    tip, a0 = x[:3].copy(), axis
     axis = perturb_axis(axis, m, v, x[3], x[4])
     if np.abs(x[3:]).max() > 1e-4:
-        # Express the covariance in the frame of the final axis, not the starting one.
-        m, v = axis_frame(tip, axis)
-        args = (*args[:4], (axis, m, v))
-        r, J = _residuals_and_jacobian(np.r_[tip, 0.0, 0.0], args)
-        w = _huber_weights(r * focal_px, huber_px)
+        # Express the covariance in the frame of the final axis, not the starting one: with
+        # b = axis0 - w_m v0 + w_v m0 and the final frame (m1, v1), the rotations w' about it
+        # relate to w by dw = T^-1 dw', T = [[v1.v0, -v1.m0], [-m1.v0, m1.m0]] / |b|, so the
+        # Jacobian's rotation rows become T^-T J_w (no evaluation in the new frame needed).
+        m1, v1 = axis_frame(tip, axis)
+        b = a0 - x[3] * v + x[4] * m
+        nb = math.sqrt(b @ b)
+        t00, t01, t10, t11 = v1 @ v / nb, -(v1 @ m) / nb, -(m1 @ v) / nb, m1 @ m / nb
+        det = t00 * t11 - t01 * t10
+        JT = JT.copy()
+        JT[3:] = np.array([[t11, -t10], [-t01, t00]]) @ JT[3:] / det  # T^-T J_w
     dof = max(rays.shape[0] - 5, 1)
-    s2 = float(np.sum(w * r * r)) / dof
+    s2 = float((w * r) @ r) / dof
     try:
-        cov = s2 * np.linalg.inv((J * w[:, None]).T @ J)
+        cov = s2 * np.linalg.inv((JT * w) @ JT.T)
     except np.linalg.LinAlgError:
         cov = np.full((5, 5), np.nan)
-    core = w >= 1.0
-    rms = float(np.sqrt(np.mean((r[core] * focal_px) ** 2))) if core.any() else float("nan")
+    rc = r[w >= 1.0]
+    rms = math.sqrt(rc @ rc / rc.size) * focal_px if rc.size else float("nan")
     return RefinedPose(tip=tip, axis=axis, cov=cov, rms_px=rms, iterations=iterations)
