@@ -50,11 +50,12 @@ def error_frames(tip_gt: FloatArray, axis_gt: FloatArray
 def rotation_vector(R: FloatArray) -> FloatArray:
     """(..., 3) axis-angle vectors of (..., 3, 3) rotation matrices (angle in [0, pi])."""
     R = np.asarray(R, dtype=np.float64)
-    tr = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0)
-    ang = np.arccos(tr)
     w = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
                   R[..., 1, 0] - R[..., 0, 1]], axis=-1)
     s = np.linalg.norm(w, axis=-1)
+    # |w| = 2 sin(angle) and trace = 1 + 2 cos(angle): atan2 keeps full precision for small
+    # angles, where arccos of the trace alone loses half the digits.
+    ang = np.arctan2(0.5 * s, 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0))
     small = s < 1e-12
     with np.errstate(invalid="ignore", divide="ignore"):
         out = np.where(small[..., None], 0.5 * w, w * (ang / np.where(small, 1.0, s))[..., None])
