@@ -10,26 +10,18 @@ one ultrasound slice (with and without the mask/depth pass of the full GT).
 from __future__ import annotations
 
 import os
-import time
-from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
 
 import scenarios.envs  # noqa: F401  (registers the ids)
+from scenarios.bench import rate
 from twin.camera import CameraIntrinsics
 
 ENV_ID = "scenarios.envs:lustwin/FindTumour-v0"
 _PUSH = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0], dtype=np.float32)
 _PUSH_STEPS = 20
 
-
-def _rate(fn: Callable[[], object], n: int) -> float:
-    fn()  # warm-up
-    t0 = time.perf_counter()
-    for _ in range(n):
-        fn()
-    return n / (time.perf_counter() - t0)
 
 
 def _make(scale: float, render: bool, full_gt: bool) -> gym.Env:
@@ -38,7 +30,7 @@ def _make(scale: float, render: bool, full_gt: bool) -> gym.Env:
                     gt="full" if full_gt else "no_laparoscope_images")
 
 
-def _env_rate(scale: float, render: bool, full_gt: bool, n: int
+def _envrate(scale: float, render: bool, full_gt: bool, n: int
               ) -> tuple[float, float, float]:
     """(env steps/s, mean contact force N over the measured steps, bare twin physics
     for one env step per s on the same pressed state) of one env."""
@@ -52,11 +44,11 @@ def _env_rate(scale: float, render: bool, full_gt: bool, n: int
     def step() -> None:
         forces.append(env.step(zero)[4]["contact_force"])
 
-    rate = _rate(step, n)
+    steps_per_s = rate(step, n)
     twin = env.unwrapped.twin
-    bare = _rate(lambda: twin.step(env.unwrapped.options.frame_skip), n)
+    bare = rate(lambda: twin.step(env.unwrapped.options.frame_skip), n)
     env.close()
-    return rate, float(np.mean(forces)), bare
+    return steps_per_s, float(np.mean(forces)), bare
 
 
 def _vector_rate(scale: float, n_envs: int, n: int) -> float:
@@ -69,7 +61,7 @@ def _vector_rate(scale: float, n_envs: int, n: int) -> float:
         for _ in range(_PUSH_STEPS):
             envs.step(push)
         zero = np.zeros((n_envs, 6), dtype=np.float32)
-        return n_envs * _rate(lambda: envs.step(zero), n)
+        return n_envs * rate(lambda: envs.step(zero), n)
     finally:
         envs.close()
 
@@ -84,10 +76,10 @@ def bench_env(quick: bool = False) -> dict:
     n = 15 if quick else 60
     scale = 0.25  # 480x270, the issue's target resolution
     frame_skip = scenarios.envs.EnvOptions().frame_skip
-    no_render, f0, bare = _env_rate(scale, render=False, full_gt=False, n=n)
-    render, f1, _ = _env_rate(scale, render=True, full_gt=False, n=n)
-    render_gt, _, _ = _env_rate(scale, render=True, full_gt=True, n=n)
-    small, _, _ = _env_rate(1 / 15, render=True, full_gt=True, n=n)
+    no_render, f0, bare = _envrate(scale, render=False, full_gt=False, n=n)
+    render, f1, _ = _envrate(scale, render=True, full_gt=False, n=n)
+    render_gt, _, _ = _envrate(scale, render=True, full_gt=True, n=n)
+    small, _, _ = _envrate(1 / 15, render=True, full_gt=True, n=n)
     two = _vector_rate(scale, 2, n)
     return {
         "cpu_cores": os.cpu_count(),

@@ -6,21 +6,12 @@ overhead is a ratio and the noise of a shared machine cancels out.
 
 from __future__ import annotations
 
-import time
-
 import mujoco
 import numpy as np
 
+from scenarios.bench import rate
 from twin.render import LaparoscopeRenderer
 from twin.sim import ProbeCommand, Twin
-
-
-def _rate(fn, n: int) -> float:
-    fn()  # warm-up
-    t0 = time.perf_counter()
-    for _ in range(n):
-        fn()
-    return n / (time.perf_counter() - t0)
 
 
 def bench_sim(quick: bool = False) -> dict:
@@ -38,15 +29,15 @@ def bench_sim(quick: bool = False) -> dict:
     twin.step(100)
     in_contact = twin.contact()[0]
 
-    ours_sps = _rate(twin.step, n_steps)
+    ours_sps = rate(twin.step, n_steps)
     bare_data = mujoco.MjData(m)
     mujoco.mj_copyData(bare_data, m, twin.data)
-    bare_sps = _rate(lambda: mujoco.mj_step(m, bare_data), n_steps)
+    bare_sps = rate(lambda: mujoco.mj_step(m, bare_data), n_steps)
 
     intr = twin.config.intrinsics
     with LaparoscopeRenderer(twin) as ren:
-        ours_rgb = _rate(ren.render_rgb, n_frames)
-        ours_full = _rate(ren.render, n_frames)
+        ours_rgb = rate(ren.render_rgb, n_frames)
+        ours_full = rate(ren.render, n_frames)
         scene_option = ren.scene_option
     # Bare MuJoCo draws the same scene (same geom groups) into an image of the output size.
     bare = mujoco.Renderer(m, intr.height, intr.width)
@@ -64,8 +55,8 @@ def bench_sim(quick: bool = False) -> dict:
         bare.render()
         bare.disable_depth_rendering()
 
-    bare_rgb_fps = _rate(bare_rgb, n_frames)
-    bare_full_fps = _rate(bare_full, n_frames)
+    bare_rgb_fps = rate(bare_rgb, n_frames)
+    bare_full_fps = rate(bare_full, n_frames)
     bare.close()
     return {
         "flex_vertices": int(m.nflexvert),

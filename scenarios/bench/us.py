@@ -7,25 +7,17 @@ the ratio is meaningful on a shared machine. `save_gallery` writes the docs imag
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from scenarios.bench import rate
 from scenarios.policies import ContactSweep
 from twin.sim import Twin
 from twin.transforms import make_T
 from twin.ultrasound import TissueModel, TumourEchogenicity, UltrasoundProbe
-
-
-def _rate(fn, n: int) -> float:
-    fn()  # warm-up
-    t0 = time.perf_counter()
-    for _ in range(n):
-        fn()
-    return n / (time.perf_counter() - t0)
 
 
 def _pressed_twin(steps: int = 400) -> Twin:
@@ -50,9 +42,9 @@ def bench_us(quick: bool = False) -> dict:
         twin = _pressed_twin()
         probe = UltrasoundProbe(twin)
         f = probe.frame()
-        labels_fps = _rate(probe.slice, n)
-        full_fps = _rate(probe.frame, n)
-        step_s = 1.0 / _rate(twin.step, max(20, n // 4))
+        labels_fps = rate(probe.slice, n)
+        full_fps = rate(probe.frame, n)
+        step_s = 1.0 / rate(twin.step, max(20, n // 4))
     finally:
         cv2.setNumThreads(threads)
     g = probe.geometry
