@@ -147,8 +147,8 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0) -> Path:
     ultrasound = UltrasoundProbe(twin, seed=seed)
     rng = np.random.default_rng(seed)
     tracker = ProbeTracker(intr.K, intr.dist, rng=rng)
-    frame_dt = 0.05
-    steps = round(frame_dt / cfg.timestep)
+    steps = max(1, round(0.04 / cfg.timestep))  # 25 frames/s of surgery
+    frame_dt = steps * cfg.timestep
     n_frames = round(duration / frame_dt)
     rows, video = [], []
     sim_s = render_s = track_s = 0.0

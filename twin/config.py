@@ -98,8 +98,8 @@ class SceneConfig:
     intrinsics: CameraIntrinsics = field(default_factory=CameraIntrinsics.laparoscope)
     deformation: DeformationPreset = DeformationPreset.NONE
     deformation_strength: float = 1.0
-    timestep: float = 0.01
-    solver_iterations: int = 20
+    timestep: float = 0.02
+    solver_iterations: int = 30
     liver_centre_world: tuple[float, float, float] = (0.0, 0.0, 0.10)
     laparoscope_trocar: Trocar = Trocar(position=(0.0, 0.17, 0.30), target=(0.02, 0.0, 0.12))
     probe_trocar: Trocar = Trocar(position=(0.17, 0.10, 0.28), target=(0.0, 0.0, 0.14))

@@ -53,7 +53,7 @@ class EnvOptions:
             privileged learning); off by default, the GT lives in `info["gt"]`.
         gt: what `info["gt"]` holds.
         action_mode: rates or absolute target poses.
-        frame_skip: physics steps per env step (10 ms each by default).
+        frame_skip: physics steps per env step (20 ms each by default).
         max_rates: joint rates at action 1 in RATE mode: rad/s, rad/s, m/s, rad/s, rad/s, rad/s.
         force_soft: contact force above which rewards are penalised, N.
         force_limit: contact force that ends the episode (terminated), N.
@@ -85,7 +85,7 @@ class EnvOptions:
     obs_gt: bool = False
     gt: GTMode = GTMode.FULL
     action_mode: ActionMode = ActionMode.RATE
-    frame_skip: int = 4
+    frame_skip: int = 2
     max_rates: tuple[float, float, float, float, float, float] = (0.25, 0.25, 0.03, 1.0, 1.0, 1.0)
     force_soft: float = 2.0
     force_limit: float = 4.0

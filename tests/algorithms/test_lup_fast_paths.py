@@ -65,7 +65,7 @@ def test_npt_normal_equations_equal_lstsq(pose):
         lam = 1.0 / np.linalg.norm(t)
         d = RADIUS / np.sin(0.5 * np.arcsin(1.0 - lam * lam))
         np.testing.assert_allclose(fit_hemisphere_npt(s, c.m_plus, c.m_minus, RADIUS, weights),
-                                   d * t * lam, rtol=1e-9)
+                                   d * t * lam, rtol=1e-9, atol=1e-12)  # atol: zero components
 
 
 def test_python_3x3_algebra_equals_numpy():

@@ -24,10 +24,10 @@ from twin.ultrasound import (
 )
 
 
-def _sweep(twin: Twin, steps: int) -> None:
+def _sweep(twin: Twin, seconds: float) -> None:
     # A loop over the right lobe that crosses a hepatic vein (not the demo's tumour loop).
     policy = ContactSweep(twin, centre_xz=(0.025, -0.015), radii_xz=(0.025, 0.015))
-    for _ in range(steps):
+    for _ in range(round(seconds / twin.config.timestep)):
         twin.set_probe(policy(twin.time, twin.contact()[1], twin.config.timestep))
         twin.step(1)
 
@@ -36,7 +36,7 @@ def _sweep(twin: Twin, steps: int) -> None:
 def probe(twin: Twin) -> UltrasoundProbe:
     """The probe pressed on the right lobe over a hepatic vein (ContactSweep, 4 s)."""
     twin.reset()
-    _sweep(twin, 400)
+    _sweep(twin, 4.0)
     return UltrasoundProbe(twin, seed=7)
 
 
