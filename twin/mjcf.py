@@ -22,7 +22,7 @@ PROBE_JOINTS = (
 )
 # Collision bits: the liver (flex, contype=conaffinity=1) touches the probe (2/1) and
 # the floor (4/1); the probe touches neither the floor nor itself.
-# Position-servo gains (discrete integration keeps them stable at 10 ms): stiff enough
+# Position-servo gains (discrete integration keeps them stable at 20 ms): stiff enough
 # that pressing 2 N on the liver deflects the head by well under a millimetre.
 _PROBE_GAINS = {
     "probe_pivot_x": (800.0, 40.0),
