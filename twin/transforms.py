@@ -8,9 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 
-# MuJoCo cameras look down -z with +y up; OpenCV looks down +z with +y down.
-R_MJCAM_CV = np.diag([1.0, -1.0, -1.0])
-
 
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """4x4 transform from a (3, 3) rotation and a (3,) translation."""

@@ -163,3 +163,4 @@ def test_external_acceleration_pulls_the_liver_and_reset_clears_it(fresh):
     np.testing.assert_allclose(fresh.liver_surface_world(), before, atol=5e-4)
     with pytest.raises(ValueError, match="a_world"):
         fresh.set_external_acceleration(np.array([np.nan, 0.0, 0.0]))
+
