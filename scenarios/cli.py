@@ -49,6 +49,20 @@ def _cmd_study(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_record(args: argparse.Namespace) -> int:
+    from scenarios.record import record
+    from scenarios.scenario import ScenarioError, load_scenario
+
+    try:
+        manifest = record(load_scenario(args.scenario), episodes=args.episodes,
+                          out_dir=Path(args.out), progress=True)
+    except ScenarioError as e:
+        print(f"lustwin record: {e}", file=sys.stderr)
+        return 2
+    print(f"recorded into {manifest.parent} (manifest: {manifest.name})")
+    return 0
+
+
 def _cmd_view(args: argparse.Namespace) -> int:
     from scenarios.viewer import open_viewer
 
@@ -78,6 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", action="store_true", help="print the table as JSON")
     s.set_defaults(func=_cmd_study)
+
+    r = sub.add_parser("record", help="record GT sequences of a scenario (resumable)")
+    r.add_argument("scenario", help="a scenario .toml file or a shipped scenario's name")
+    r.add_argument("--episodes", type=int, default=1)
+    r.add_argument("--out", required=True, help="dataset folder (created; resumed if present)")
+    r.set_defaults(func=_cmd_record)
 
     v = sub.add_parser("view", help="open the interactive MuJoCo viewer on the scene")
     v.add_argument("--seed", type=int, default=0)

@@ -22,3 +22,9 @@ def test_bench_sim_reports_ours_beside_bare_mujoco(capsys):
     for key in ("steps_per_s", "bare_mj_step_per_s", "rgb_fps", "bare_render_fps",
                 "rgb_masks_depth_fps", "bare_rgb_seg_depth_fps"):
         assert result[key] > 0
+
+
+def test_record_refuses_an_unknown_scenario_and_names_the_shipped_ones(tmp_path, capsys):
+    assert main(["record", "no_such_scenario", "--out", str(tmp_path / "d")]) == 2
+    err = capsys.readouterr().err
+    assert "no_such_scenario" in err and "sweep_shaft_visible" in err
