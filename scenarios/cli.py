@@ -25,6 +25,10 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         from scenarios.bench.env import bench_env
 
         result = bench_env(quick=args.quick)
+    elif args.target == "tracking":
+        from scenarios.bench.tracking import bench_tracking
+
+        result = bench_tracking(quick=args.quick)
     elif args.target == "us":
         from scenarios.bench.us import bench_us
 
@@ -42,10 +46,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_study(args: argparse.Namespace) -> int:
-    from scenarios.studies.lup import study_lup
+    if args.name == "tracking":
+        from scenarios.studies.tracking import study_tracking as study
+    else:
+        from scenarios.studies.lup import study_lup as study
 
-    table = study_lup(Path(args.out), quick=args.quick, seed=args.seed)
-    print(json.dumps(table, indent=2) if args.json else f"study written to {args.out}")
+    out = args.out or f"out/study_{args.name}"
+    table = study(Path(out), quick=args.quick, seed=args.seed)
+    print(json.dumps(table, indent=2) if args.json else f"study written to {out}")
     return 0
 
 
@@ -80,14 +88,14 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_demo)
 
     b = sub.add_parser("bench", help="measure speed (prints figures; never asserts)")
-    b.add_argument("target", choices=["sim", "lup", "us", "env"])
+    b.add_argument("target", choices=["sim", "lup", "us", "env", "tracking"])
     b.add_argument("--json", action="store_true", help="print JSON")
     b.add_argument("--quick", action="store_true", help="fewer repetitions")
     b.set_defaults(func=_cmd_bench)
 
     s = sub.add_parser("study", help="run an evaluation study")
-    s.add_argument("name", choices=["lup"])
-    s.add_argument("--out", default="out/study_lup")
+    s.add_argument("name", choices=["lup", "tracking"])
+    s.add_argument("--out", default=None, help="output folder (default: out/study_NAME)")
     s.add_argument("--quick", action="store_true", help="fewer trials")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", action="store_true", help="print the table as JSON")

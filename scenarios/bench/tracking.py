@@ -1,0 +1,166 @@
+"""`lustwin bench tracking`: frames per second of each 6-DoF tracking method from masks.
+
+Masks are exact 960x540 renders of the twin's probe geometry (`algorithms.tracking.synthetic`)
+along a seeded planar sweep at 25 frames/s, so the figures do not depend on the twin. Making
+the masks is set-up and is not timed. One process pinned to one CPU with OpenCV's thread pool
+off times, in one run:
+
+- LUP alone: the 5-DoF pose of the head mask, with the shaft centroid as the back hint (as the
+  tracker does);
+- LARLUS: `ProbeTracker.update` with the shaft visible and the UKFs on, over the frames that
+  end as LARLUS;
+- MSPDR: `ProbeTracker.update` with the shaft hidden and the UKFs on, once the window of
+  N = 200 5-DoF poses is full (the fill is run from masks too, untimed).
+
+Each rate is frames / total time of that method's frames, beside the median per-frame time.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from algorithms.lup import estimate_pose
+from algorithms.spherocylinder import silhouette_mask
+from algorithms.tracking import Method, MspdrOptions, ProbeTracker, TrackerOptions
+from algorithms.tracking.synthetic import ProbeShape, probe_masks, sweep_trajectory
+
+__all__ = ["bench_tracking"]
+
+W, H, F = 960, 540, 617.5
+K = np.array([[F, 0.0, (W - 1) / 2], [0.0, F, (H - 1) / 2], [0.0, 0.0, 1.0]])
+LEVER_L1 = -0.5  # rad: the transducer on the outside of the bend (TransducerSide.CONVEX)
+FPS = 25.0
+SHAFT_START = 40
+
+
+def _cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _centroid(mask: NDArray[np.bool_]) -> NDArray[np.float64] | None:
+    ys, xs = np.nonzero(mask)
+    return None if xs.size == 0 else np.array([xs.mean(), ys.mean()])
+
+
+def _figures(name: str, seconds: list[float]) -> dict:
+    """`{name}_fps` (frames over their total time), `{name}_median_ms` and `{name}_frames`."""
+    s = np.asarray(seconds, dtype=np.float64)
+    if s.size == 0:
+        return {f"{name}_fps": 0.0, f"{name}_median_ms": float("nan"), f"{name}_frames": 0}
+    return {f"{name}_fps": round(float(s.size / s.sum()), 1),
+            f"{name}_median_ms": round(float(np.median(s) * 1e3), 3),
+            f"{name}_frames": int(s.size)}
+
+
+def bench_tracking(quick: bool = False) -> dict:
+    """Frames/s from masks of LUP (5 DoF), LARLUS + UKF and MSPDR + UKF on one core.
+
+    Args:
+        quick: 30 LARLUS/LUP frames and 20 MSPDR frames after the fill, instead of 120 and 100
+            (the window fill of N - 1 = 199 frames is the same in both modes).
+
+    Returns:
+        A flat dict: `lup_*`, `larlus_*`, `mspdr_*` figures (`_fps`, `_median_ms`, `_frames`),
+        the frames each tracker run ended in another method, the set-up and the machine.
+    """
+    n_shaft, n_mspdr = (30, 20) if quick else (120, 100)
+    window = MspdrOptions().window
+    shape = ProbeShape()
+    rng = np.random.default_rng(3)
+    T, ts = sweep_trajectory(window - 1 + n_mspdr, rng, fps=FPS)
+    # The shaft is in view (long enough for its lines) over frames 40-165 of this sweep.
+    shaft_frames = slice(SHAFT_START, SHAFT_START + n_shaft)
+    shaft_masks = [probe_masks(Ti, LEVER_L1, K, None, (W, H), shape) for Ti in T[shaft_frames]]
+    # With the shaft hidden only the head mask is needed, and it is ~3x cheaper to draw.
+    head_masks = [silhouette_mask(Ti[:3, 3], Ti[:3, 2], shape.radius, shape.head_length, K,
+                                  None, (W, H)) for Ti in T]
+    options = TrackerOptions(radius=shape.radius)
+
+    old_aff = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    old_threads = cv2.getNumThreads()
+    try:
+        if old_aff:
+            os.sched_setaffinity(0, {min(old_aff)})
+        cv2.setNumThreads(1)
+        g = np.random.default_rng(1)
+        clock = time.perf_counter
+
+        # Warm-up (first-call imports and caches), then LUP alone.
+        estimate_pose(shaft_masks[0][0], K, None, shape.radius, g, options.lup,
+                      back_hint_px=_centroid(shaft_masks[0][1]))
+        lup_s, lup_failed = [], 0
+        for head, shaft in shaft_masks:
+            t0 = clock()
+            r = estimate_pose(head, K, None, shape.radius, g, options.lup,
+                              back_hint_px=_centroid(shaft))
+            dt = clock() - t0
+            if r.ok:
+                lup_s.append(dt)
+            else:
+                lup_failed += 1
+
+        tracker = ProbeTracker(K, None, options, rng=g)
+        larlus_s, larlus_other = [], 0
+        for (head, shaft), t in zip(shaft_masks, ts[shaft_frames], strict=True):
+            t0 = clock()
+            r = tracker.update(head, shaft, float(t))
+            dt = clock() - t0
+            if r.method is Method.LARLUS:
+                larlus_s.append(dt)
+            else:
+                larlus_other += 1
+
+        tracker = ProbeTracker(K, None, options, rng=g)
+        for head, t in zip(head_masks[:window - 1], ts, strict=False):
+            tracker.update(head, None, float(t))
+        mspdr_s, mspdr_other = [], 0
+        for head, t in zip(head_masks[window - 1:], ts[window - 1:], strict=True):
+            t0 = clock()
+            r = tracker.update(head, None, float(t))
+            dt = clock() - t0
+            if r.method is Method.MSPDR:
+                mspdr_s.append(dt)
+            else:
+                mspdr_other += 1
+    finally:
+        cv2.setNumThreads(old_threads)
+        if old_aff:
+            os.sched_setaffinity(0, old_aff)
+
+    out: dict = {}
+    out.update(_figures("lup", lup_s))
+    out.update(_figures("larlus", larlus_s))
+    out.update(_figures("mspdr", mspdr_s))
+    out.update({
+        "lup_failed_frames": lup_failed,
+        "larlus_run_other_method_frames": larlus_other,
+        "mspdr_run_other_method_frames": mspdr_other,
+        "targets_fps": {"larlus": 200, "mspdr": 100},
+        "image_wh": [W, H],
+        "focal_px": F,
+        "lever_l1_rad": LEVER_L1,
+        "sequence": f"sweep_trajectory seed 3 at {FPS:g} frames/s, exact masks",
+        "shaft_frames": [SHAFT_START, SHAFT_START + n_shaft],
+        "mspdr_window": window,
+        "filtered": options.filter,
+        "quick": quick,
+        "cpu": _cpu_name(),
+        "one_core": bool(old_aff),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+    })
+    return out
