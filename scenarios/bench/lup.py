@@ -8,12 +8,9 @@ repeats of a loop over all poses, which is what a shared machine lets one compar
 
 from __future__ import annotations
 
-import os
-import platform
 import time
 from collections.abc import Callable
 
-import cv2
 import numpy as np
 
 from algorithms.lup import ContourMode, Label, LupOptions, estimate_pose, estimate_pose_from_contour
@@ -22,6 +19,7 @@ from algorithms.lup.contour import extract_contour
 from algorithms.lup.hemisphere import HemisphereEstimator
 from algorithms.lup.ransac import RansacOptions, ransac
 from algorithms.spherocylinder import project_points, silhouette_mask
+from scenarios.bench import machine_info, one_core
 
 W, H, F = 960, 540, 617.5
 K = np.array([[F, 0.0, (W - 1) / 2], [0.0, F, (H - 1) / 2], [0.0, 0.0, 1.0]])
@@ -57,16 +55,6 @@ def _best_rate(fn: Callable[[int], object], n: int, repeats: int) -> float:
     return n / best
 
 
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
 
 def bench_lup(quick: bool = False) -> dict:
     """Poses/s of LUP from a 960x540 mask and from a contour, and of the baselines.
@@ -99,12 +87,7 @@ def bench_lup(quick: bool = False) -> dict:
         cap_rays.append(r / np.linalg.norm(r, axis=1, keepdims=True))
     thr = 1.5 / F
 
-    old_aff = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
-    old_threads = cv2.getNumThreads()
-    try:
-        if old_aff:
-            os.sched_setaffinity(0, {min(old_aff)})
-        cv2.setNumThreads(1)
+    with one_core() as pinned:
         g = np.random.default_rng(1)
 
         def lup_mask(i: int, o: LupOptions | None = None) -> object:
@@ -138,10 +121,6 @@ def bench_lup(quick: bool = False) -> dict:
             "cap_ellipse_wong_per_s": _best_rate(
                 lambda i: sphere_from_ellipse(cap_px[i], K, RADIUS), n_poses, repeats),
         }
-    finally:
-        cv2.setNumThreads(old_threads)
-        if old_aff:
-            os.sched_setaffinity(0, old_aff)
     out: dict = {k: round(v, 1) for k, v in rates.items()}
     out.update({k.replace("_per_s", "_ms"): round(1e3 / v, 4) for k, v in rates.items()})
     out.update({
@@ -152,10 +131,6 @@ def bench_lup(quick: bool = False) -> dict:
         "repeats": repeats,
         "mean_contour_points": float(np.mean([len(c.points) for c in contours])),
         "mean_cap_points": float(np.mean([len(c) for c in cap_px])),
-        "cpu": _cpu_name(),
-        "one_core": bool(old_aff),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "opencv": cv2.__version__,
+        **machine_info(pinned),
     })
     return out

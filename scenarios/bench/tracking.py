@@ -17,11 +17,8 @@ Each rate is frames / total time of that method's frames, beside the median per-
 
 from __future__ import annotations
 
-import os
-import platform
 import time
 
-import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -29,6 +26,7 @@ from algorithms.lup import estimate_pose
 from algorithms.spherocylinder import silhouette_mask
 from algorithms.tracking import Method, MspdrOptions, ProbeTracker, TrackerOptions
 from algorithms.tracking.synthetic import ProbeShape, probe_masks, sweep_trajectory
+from scenarios.bench import machine_info, one_core
 
 __all__ = ["bench_tracking"]
 
@@ -39,20 +37,26 @@ FPS = 25.0
 SHAFT_START = 40
 
 
-def _cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
 
 def _centroid(mask: NDArray[np.bool_]) -> NDArray[np.float64] | None:
     ys, xs = np.nonzero(mask)
     return None if xs.size == 0 else np.array([xs.mean(), ys.mean()])
+
+
+def _timed_updates(tracker: ProbeTracker, frames: list, method: Method
+                   ) -> tuple[list[float], int]:
+    """Seconds of each `update` over (head, shaft or None, t) frames that ended in
+    `method`, and how many ended in another method."""
+    seconds, other = [], 0
+    for head, shaft, t in frames:
+        t0 = time.perf_counter()
+        r = tracker.update(head, shaft, float(t))
+        dt = time.perf_counter() - t0
+        if r.method is method:
+            seconds.append(dt)
+        else:
+            other += 1
+    return seconds, other
 
 
 def _figures(name: str, seconds: list[float]) -> dict:
@@ -89,12 +93,7 @@ def bench_tracking(quick: bool = False) -> dict:
                                   None, (W, H)) for Ti in T]
     options = TrackerOptions(radius=shape.radius)
 
-    old_aff = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
-    old_threads = cv2.getNumThreads()
-    try:
-        if old_aff:
-            os.sched_setaffinity(0, {min(old_aff)})
-        cv2.setNumThreads(1)
+    with one_core() as pinned:
         g = np.random.default_rng(1)
         clock = time.perf_counter
 
@@ -113,32 +112,16 @@ def bench_tracking(quick: bool = False) -> dict:
                 lup_failed += 1
 
         tracker = ProbeTracker(K, None, options, rng=g)
-        larlus_s, larlus_other = [], 0
-        for (head, shaft), t in zip(shaft_masks, ts[shaft_frames], strict=True):
-            t0 = clock()
-            r = tracker.update(head, shaft, float(t))
-            dt = clock() - t0
-            if r.method is Method.LARLUS:
-                larlus_s.append(dt)
-            else:
-                larlus_other += 1
+        larlus_s, larlus_other = _timed_updates(
+            tracker, [(h, s, t) for (h, s), t in zip(shaft_masks, ts[shaft_frames], strict=True)],
+            Method.LARLUS)
 
         tracker = ProbeTracker(K, None, options, rng=g)
         for head, t in zip(head_masks[:window - 1], ts, strict=False):
             tracker.update(head, None, float(t))
-        mspdr_s, mspdr_other = [], 0
-        for head, t in zip(head_masks[window - 1:], ts[window - 1:], strict=True):
-            t0 = clock()
-            r = tracker.update(head, None, float(t))
-            dt = clock() - t0
-            if r.method is Method.MSPDR:
-                mspdr_s.append(dt)
-            else:
-                mspdr_other += 1
-    finally:
-        cv2.setNumThreads(old_threads)
-        if old_aff:
-            os.sched_setaffinity(0, old_aff)
+        mspdr_s, mspdr_other = _timed_updates(
+            tracker, [(h, None, t) for h, t in zip(head_masks[window - 1:], ts[window - 1:],
+                                                   strict=True)], Method.MSPDR)
 
     out: dict = {}
     out.update(_figures("lup", lup_s))
@@ -157,10 +140,6 @@ def bench_tracking(quick: bool = False) -> dict:
         "mspdr_window": window,
         "filtered": options.filter,
         "quick": quick,
-        "cpu": _cpu_name(),
-        "one_core": bool(old_aff),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "opencv": cv2.__version__,
+        **machine_info(pinned),
     })
     return out
