@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from pathlib import Path
@@ -16,27 +17,30 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# `lustwin bench NAME` and `lustwin study NAME`: NAME -> (module, function). The function
+# takes `quick` (and, for studies, `out` and `seed`) and returns a JSON-able dict.
+BENCHES = {
+    "sim": ("scenarios.bench.sim", "bench_sim"),
+    "lup": ("scenarios.bench.lup", "bench_lup"),
+    "us": ("scenarios.bench.us", "bench_us"),
+    "env": ("scenarios.bench.env", "bench_env"),
+    "tracking": ("scenarios.bench.tracking", "bench_tracking"),
+}
+STUDIES = {
+    "lup": ("scenarios.studies.lup", "study_lup"),
+    "tracking": ("scenarios.studies.tracking", "study_tracking"),
+}
+# Commands with their own arguments: name -> module with `add_arguments(parser)` and
+# `run(args) -> int`. The module must import quickly (heavy imports inside `run`).
+COMMANDS: dict[str, str] = {}
+
+
+def _load(module: str, name: str):
+    return getattr(importlib.import_module(module), name)
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
-    if args.target == "sim":
-        from scenarios.bench.sim import bench_sim
-
-        result = bench_sim(quick=args.quick)
-    elif args.target == "env":
-        from scenarios.bench.env import bench_env
-
-        result = bench_env(quick=args.quick)
-    elif args.target == "tracking":
-        from scenarios.bench.tracking import bench_tracking
-
-        result = bench_tracking(quick=args.quick)
-    elif args.target == "us":
-        from scenarios.bench.us import bench_us
-
-        result = bench_us(quick=args.quick)
-    else:
-        from scenarios.bench.lup import bench_lup
-
-        result = bench_lup(quick=args.quick)
+    result = _load(*BENCHES[args.target])(quick=args.quick)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -46,13 +50,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_study(args: argparse.Namespace) -> int:
-    if args.name == "tracking":
-        from scenarios.studies.tracking import study_tracking as study
-    else:
-        from scenarios.studies.lup import study_lup as study
-
     out = args.out or f"out/study_{args.name}"
-    table = study(Path(out), quick=args.quick, seed=args.seed)
+    table = _load(*STUDIES[args.name])(Path(out), quick=args.quick, seed=args.seed)
     print(json.dumps(table, indent=2) if args.json else f"study written to {out}")
     return 0
 
@@ -88,13 +87,13 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_cmd_demo)
 
     b = sub.add_parser("bench", help="measure speed (prints figures; never asserts)")
-    b.add_argument("target", choices=["sim", "lup", "us", "env", "tracking"])
+    b.add_argument("target", choices=sorted(BENCHES))
     b.add_argument("--json", action="store_true", help="print JSON")
     b.add_argument("--quick", action="store_true", help="fewer repetitions")
     b.set_defaults(func=_cmd_bench)
 
     s = sub.add_parser("study", help="run an evaluation study")
-    s.add_argument("name", choices=["lup", "tracking"])
+    s.add_argument("name", choices=sorted(STUDIES))
     s.add_argument("--out", default=None, help="output folder (default: out/study_NAME)")
     s.add_argument("--quick", action="store_true", help="fewer trials")
     s.add_argument("--seed", type=int, default=0)
@@ -110,6 +109,12 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("view", help="open the interactive MuJoCo viewer on the scene")
     v.add_argument("--seed", type=int, default=0)
     v.set_defaults(func=_cmd_view)
+
+    for name, module in COMMANDS.items():
+        mod = importlib.import_module(module)
+        c = sub.add_parser(name, help=(mod.__doc__ or "").strip().splitlines()[0])
+        mod.add_arguments(c)
+        c.set_defaults(func=mod.run)
     return p
 
 
