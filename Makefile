@@ -23,6 +23,7 @@ test: $(STAMP)
 	$(BIN)/lustwin demo --quick --out .cache/demo_smoke
 
 test-all: $(STAMP)
+	$(BIN)/pip install --quiet -e '.[test,ray]'
 	$(BIN)/ruff check twin algorithms scenarios tests
 	$(BIN)/python -m pytest -q -n 2 -m ''
 	$(BIN)/lustwin demo --out .cache/demo_full

@@ -1,0 +1,1 @@
+"""Multimodal registration of the preoperative liver model (thesis chapter 5)."""

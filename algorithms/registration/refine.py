@@ -1,0 +1,343 @@
+# Thesis Algorithm 5: joint registration of the preop model (D), the LUS probe pose (xi, theta)
+# and the US extrinsic e to one laparoscopic image and one ultrasound image. cam frame, metres;
+# reported costs in mm / px / rad / counts as the terms define them.
+"""Algorithm 5: initialisation (lines 1-4) and the refinement loop (lines 5-11)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import NDArray
+from scipy.optimize import differential_evolution, minimize_scalar
+
+from algorithms.registration import terms
+from algorithms.registration.base import (
+    BaseOptions,
+    BaseResult,
+    ImageAnnotations,
+    c2_blocks,
+    reg_prp_to_lap,
+)
+from algorithms.registration.blas import single_threaded_blas
+from algorithms.registration.geometry import (
+    head_pose,
+    probe_samples,
+    query_surface,
+    transducer_samples,
+    xi_from_axis,
+)
+from algorithms.registration.model import DeformableModel, Pose
+from algorithms.registration.solver import Block, SolveHistory, levenberg_marquardt
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ProbeModel:
+    """LUS probe geometry (metres): head radius, articulation-to-tip length, transducer
+    length, and the distance behind the tip centre of US column 0 at e = 0."""
+
+    radius: float = 0.005
+    head_length: float = 0.030
+    transducer_length: float = 0.028
+    us_start: float = 0.001
+
+
+@dataclass(frozen=True)
+class UltrasoundObservation:
+    """One US image's tumour annotation.
+
+    Attributes:
+        profile_px: (P, 2) tumour contour (u, v) px; empty when no tumour is seen.
+        scale: (2,) (s_x, s_y) m/px. T_head_us0: (4, 4) us -> head at e = 0.
+    """
+
+    profile_px: FloatArray
+    scale: FloatArray
+    T_head_us0: FloatArray
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """Weights (thesis 5.4: lambda2 0.1, lambda3 = lambda4 = lambda5 = 10, lambda8 3, tau 3.5)
+    and solver settings of Algorithm 5.
+
+    Attributes:
+        tau_mm: convergence when the Frobenius norm of the change of the control-node
+            displacements is below it, mm.
+        max_rounds: refinement rounds at most. gn_iterations: LM iterations per round.
+        de_maxiter, de_popsize, seed: differential evolution (scipy) settings.
+        xi_bounds: half-widths of the DE box about the current xi: angles (rad), position (m).
+        theta_bound: half-width about the current theta, rad. e_bounds: (lo, hi) m.
+        mismatch_mm: C7 above it after refinement flags the tumour profile as unmatched.
+        gn_free: what the Gauss-Newton steps (lines 3, 9) move: "all" (rigid placement and
+            deformation, as the thesis) or "deform" (the base method's placement is kept).
+    """
+
+    lambda2: float = 0.1
+    lambda3: float = 10.0
+    lambda4: float = 10.0
+    lambda5: float = 10.0
+    lambda8: float = 3.0
+    tau_mm: float = 3.5
+    max_rounds: int = 4
+    gn_iterations: int = 8
+    de_maxiter: int = 25
+    de_popsize: int = 8
+    seed: int = 0
+    xi_bounds: tuple[float, float] = (np.radians(3.0), 0.003)
+    theta_bound: float = np.radians(60.0)
+    e_bounds: tuple[float, float] = (-0.005, 0.005)
+    mismatch_mm: float = 1.5
+    gn_free: str = "all"
+    base: BaseOptions = field(default_factory=BaseOptions)
+
+
+@dataclass
+class RefineResult:
+    """Outcome of Algorithm 5.
+
+    Attributes:
+        ok: a registration was made (False: the base method failed; see reason).
+        reason: '' or why not. flags: conditions met, e.g. 'no_us_tumour',
+            'tumour_mismatch' (the preop tumour does not match the US profile: thesis 5.4.4,
+            AR should not be shown), 'not_converged'.
+        pose: D. xi: (5,). theta: rad. e: m.
+        tumour_cam: (M, 3) the deformed tumour (for full-tumour AR).
+        rounds: per refinement round, the thesis cost of each term (C1-C8).
+        base_pose: D after line 1. init_xi: xi after line 2. seconds: wall time.
+    """
+
+    ok: bool
+    reason: str
+    flags: list[str]
+    pose: Pose
+    xi: FloatArray
+    theta: float
+    e: float
+    tumour_cam: FloatArray
+    rounds: list[dict[str, float]] = field(default_factory=list)
+    base_pose: Pose | None = None
+    init_xi: FloatArray | None = None
+    seconds: float = 0.0
+    history: SolveHistory | None = None
+
+    @property
+    def show_ar(self) -> bool:
+        """Whether the full-tumour AR may be shown (thesis 5.4.4)."""
+        return self.ok and "tumour_mismatch" not in self.flags
+
+
+class _Problem:
+    """The fixed data of one registration and the thesis cost terms on it."""
+
+    def __init__(self, model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
+                 probe_contour: FloatArray, us: UltrasoundObservation, probe: ProbeModel,
+                 o: RefineOptions) -> None:
+        self.model, self.ann, self.K, self.o, self.probe = model, ann, K, o, probe
+        c = np.asarray(probe_contour, dtype=np.float64).reshape(-1, 2)
+        # C3 is evaluated thousands of times by DE: an even subset of the contour suffices
+        # for its mean (documented in docs/registration.md).
+        self.contour = c[np.linspace(0, len(c) - 1, min(len(c), 80)).astype(int)] if len(c) else c
+        self.us = us
+        self.samples = probe_samples(probe.radius, probe.head_length, 520)
+        self.trans = transducer_samples(probe.radius, probe.us_start, probe.transducer_length, 32)
+        prof = terms.profile_metric(us.profile_px, us.scale)
+        self.profile = terms.resample_closed(prof, 1e-3) if len(prof) >= 3 else np.zeros((0, 2))
+        self.has_tumour = len(self.profile) >= 3
+        self.faces = model.preop.liver_faces
+        self.tfaces = model.preop.tumour_faces
+
+    # ---- thesis values
+    def c3_mean_px(self, xi: FloatArray) -> float:
+        n = max(len(self.contour), 1)
+        return terms.c3_probe_reprojection(xi, self.contour, self.K, self.probe.radius,
+                                           self.probe.head_length) / n
+
+    def c7_mm(self, tumour: FloatArray, xi: FloatArray, theta: float, e: float) -> float:
+        T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
+        sl = terms.slice_tumour(tumour, self.tfaces, T)
+        return 1e3 * terms.c7_profile_shape(self.profile, sl)
+
+    def costs(self, pose: Pose, xi: FloatArray, theta: float, e: float) -> dict[str, float]:
+        m = self.model
+        V = m.surface(pose)
+        P = terms.probe_points_cam(xi, theta, self.samples)
+        fn, n = c2_blocks(m, self.ann, self.K, 1.0)
+        c2 = sum(float(b.r @ b.r) for b in fn(pose, False)) / max(n, 1)
+        out = {"C1": m.c1(pose), "C2": c2, "C3": self.c3_mean_px(xi),
+               "C4": terms.c4_non_collision(P, V, self.faces),
+               "C5": 1e3 * terms.c5_contact_position(P, V, self.faces) / len(P),
+               "C6": terms.c6_transducer_orientation(xi, theta, self.trans, V, self.faces)}
+        if self.has_tumour:
+            tum = m.tumour(pose)
+            T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
+            sl = terms.slice_tumour(tum, self.tfaces, T)
+            out["C7"] = 1e3 * terms.c7_profile_shape(self.profile, sl)
+            out["C8"] = 1e3 * terms.c8_profile_position(self.profile, sl)
+        return out
+
+    # ---- Gauss-Newton blocks (line 3 and line 9)
+    def contact_blocks(self, xi: FloatArray, theta: float, e: float, with_tumour: bool):
+        """Residual function of C4, C5 (and C8) for the LM over D, in mm."""
+        m, o = self.model, self.o
+        pre = m.preop
+        P = terms.probe_points_cam(xi, theta, self.samples)
+        n = len(P)
+
+        def fn(pose: Pose, jac: bool = True) -> list[Block]:
+            V = m.surface(pose)
+            q = query_surface(P, V, self.faces)
+            inside = q.signed < 0
+            r4 = np.where(inside, -q.signed, 0.0)
+            # C5 in its least-squares form: the gap between the probe and the liver (the
+            # nearest sample's outside distance), zero in contact (see docs/registration.md).
+            k = int(np.argmin(q.signed))
+            gap = max(float(q.signed[k]), 0.0)
+            r5 = np.array([gap])
+            out = [Block("C4", o.lambda4 / n * 1e6, r4, None), Block("C5", o.lambda5 * 1e6, r5,
+                                                                     None)]
+            if jac:
+                Jd = terms.surface_jacobian(q, self.faces, len(V))
+                J4 = sp.diags(np.where(inside, -1.0, 0.0)) @ Jd
+                J5 = Jd[k] if gap > 0 else Jd[k] * 0.0
+                out[0] = Block("C4", out[0].lam, r4,
+                               m.chain(J4, pre.liver_vertices, m.W3_surface, pose))
+                out[1] = Block("C5", out[1].lam, r5,
+                               m.chain(J5, pre.liver_vertices, m.W3_surface, pose))
+            if with_tumour and self.has_tumour:
+                T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
+                r8, J8 = terms.c8_residuals(self.profile, m.tumour(pose), self.tfaces, T)
+                Jp = m.chain(J8, pre.tumour_vertices, m.W3_tumour, pose) if jac else None
+                out.append(Block("C8", o.lambda8 * 1e6, r8, Jp))
+            return out
+
+        return fn
+
+    def combined(self, *fns):
+        def fn(pose: Pose, jac: bool = True) -> list[Block]:
+            return [b for f in fns for b in f(pose, jac)]
+
+        return fn
+
+
+def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
+             T_cam_preop_init: FloatArray, probe_contour: FloatArray, xi0: FloatArray,
+             us: UltrasoundObservation, probe: ProbeModel | None = None,
+             options: RefineOptions | None = None, base: BaseResult | None = None
+             ) -> RefineResult:
+    """Algorithm 5 from the base method's inputs plus the probe and the ultrasound.
+
+    Args:
+        model: the deformable preop model. ann: image annotations (undistorted px). K: (3, 3).
+        T_cam_preop_init: (4, 4) initial rigid placement for the base method.
+        probe_contour: (N, 2) probe-head silhouette points, undistorted px (C3).
+        xi0: (5,) the 5-DoF pose from LUP (line 2; see `xi_from_lup`).
+        us: the ultrasound tumour annotation. probe: geometry. options: RefineOptions
+            (max_rounds = 0 stops after the initialisation, lines 1-4: "base + contact").
+        base: a result of `reg_prp_to_lap` for these inputs, to skip line 1.
+
+    Returns:
+        RefineResult with the costs of each term per round and the flags.
+    """
+    o = options or RefineOptions()
+    pr = probe or ProbeModel()
+    t0 = time.perf_counter()
+    K = np.asarray(K, dtype=np.float64)
+    # Line 1: the base method.
+    base = base or reg_prp_to_lap(model, ann, K, T_cam_preop_init, o.base)
+    xi = np.asarray(xi0, dtype=np.float64).copy()
+    if not base.ok:
+        return RefineResult(False, f"base: {base.reason}", [], base.pose, xi, 0.0, 0.0,
+                            model.tumour(base.pose), base_pose=base.pose, init_xi=xi.copy(),
+                            seconds=time.perf_counter() - t0, history=base.history)
+    prob = _Problem(model, ann, K, probe_contour, us, pr, o)
+    flags = [] if prob.has_tumour else ["no_us_tumour"]
+    hist = base.history
+    pose = base.pose
+    fn2, _ = c2_blocks(model, ann, K, o.lambda2, o.base.px_scale)
+    w1 = o.base.c1_weight
+    with single_threaded_blas():
+        # Line 3: probe-liver contact (D; xi stays the LUP pose, which C3 pins in the image).
+        theta = _best_theta(prob, pose, xi)
+        fn = prob.combined(fn2, prob.contact_blocks(xi, theta, 0.0, with_tumour=False))
+        pose, hist = levenberg_marquardt(model, pose, fn, w1=w1, free=o.gn_free,
+                                         max_iter=o.gn_iterations, history=hist)
+        # Line 4: theta from the transducer-liver orientation C6, e = 0.
+        theta, e = _best_theta(prob, pose, xi), 0.0
+        rounds = [prob.costs(pose, xi, theta, e)]
+        converged = False
+        for k in range(o.max_rounds):
+            # Line 7: differential evolution on (xi, theta, e) for C7 + lambda3 C3.
+            if prob.has_tumour:
+                xi, theta, e = _de_step(prob, pose, xi, theta, e, o, seed=o.seed + k)
+            # Lines 8-9: Gauss-Newton on D for C1 + l2 C2 + l4 C4 + l5 C5 + l8 C8.
+            U_prev = pose.U.copy()
+            fn = prob.combined(fn2, prob.contact_blocks(xi, theta, e, with_tumour=True))
+            pose, hist = levenberg_marquardt(model, pose, fn, w1=w1, free=o.gn_free,
+                                             max_iter=o.gn_iterations, history=hist)
+            rounds.append(prob.costs(pose, xi, theta, e))
+            # Line 10: convergence on the control-node displacements.
+            if 1e3 * np.linalg.norm(pose.U - U_prev) < o.tau_mm:
+                converged = True
+                break
+    if not converged and o.max_rounds > 0:
+        flags.append("not_converged")
+    if prob.has_tumour and rounds[-1].get("C7", 0.0) > o.mismatch_mm:
+        flags.append("tumour_mismatch")
+    return RefineResult(True, "", flags, pose, xi, float(theta), float(e), model.tumour(pose),
+                        rounds, base.pose, np.asarray(xi0, dtype=np.float64).copy(),
+                        time.perf_counter() - t0, hist)
+
+
+def _best_theta(prob: _Problem, pose: Pose, xi: FloatArray) -> float:
+    """Line 4: theta = argmin C6 (1 deg grid over the circle, then a bounded refinement)."""
+    V = prob.model.surface(pose)
+    grid = np.radians(np.arange(0.0, 360.0, 2.0)) - np.pi
+    # All grid angles in one surface query (C6 summed per angle).
+    P = np.vstack([terms.probe_points_cam(xi, t, prob.trans) for t in grid])
+    nrm = query_surface(P, V, prob.faces).normal.reshape(len(grid), -1, 3)
+    U = np.array([terms.transducer_direction(xi, t) for t in grid])
+    c = np.arccos(np.clip(np.einsum("gpi,gi->gp", nrm, U), -1.0, 1.0)).sum(axis=1)
+    t0 = float(grid[int(np.argmin(c))])
+    res = minimize_scalar(lambda t: terms.c6_transducer_orientation(xi, t, prob.trans, V,
+                                                                    prob.faces),
+                          bounds=(t0 - np.radians(2), t0 + np.radians(2)), method="bounded",
+                          options={"xatol": 1e-4})
+    return float(np.angle(np.exp(1j * res.x)))  # in [-pi, pi]
+
+
+def _de_step(prob: _Problem, pose: Pose, xi: FloatArray, theta: float, e: float,
+             o: RefineOptions, seed: int) -> tuple[FloatArray, float, float]:
+    """Line 7: (xi, theta, e) = argmin C7 (mm) + lambda3 C3 (mean px) by differential evolution."""
+    tum = prob.model.tumour(pose)
+    da, dt = o.xi_bounds
+    lo = np.concatenate([xi - [da, da, dt, dt, dt], [theta - o.theta_bound, o.e_bounds[0]]])
+    hi = np.concatenate([xi + [da, da, dt, dt, dt], [theta + o.theta_bound, o.e_bounds[1]]])
+
+    def f(x: FloatArray) -> float:
+        c3 = prob.c3_mean_px(x[:5])
+        if not np.isfinite(c3):
+            return 1e9
+        return prob.c7_mm(tum, x[:5], x[5], x[6]) + o.lambda3 * c3
+
+    x0 = np.concatenate([xi, [theta, e]])
+    res = differential_evolution(f, list(zip(lo, hi, strict=True)), x0=x0, maxiter=o.de_maxiter,
+                                 popsize=o.de_popsize, seed=seed, polish=False, tol=1e-6)
+    best = res.x if res.fun <= f(x0) else x0
+    return best[:5].copy(), float(best[5]), float(best[6])
+
+
+def xi_from_lup(tip: FloatArray, axis: FloatArray) -> FloatArray:
+    """(5,) xi of a LUP result (tip centre and head axis, cam frame)."""
+    return xi_from_axis(tip, axis)
+
+
+def theta_of(T_cam_head: FloatArray, xi: FloatArray) -> float:
+    """The sixth DoF theta with head_pose(xi, theta)[:3, 0] closest to T_cam_head's +x."""
+    R0 = head_pose(xi, 0.0)[:3, :3]
+    x = np.asarray(T_cam_head)[:3, 0]
+    return float(np.arctan2(x @ R0[:, 1], x @ R0[:, 0]))

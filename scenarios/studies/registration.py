@@ -1,0 +1,269 @@
+"""`lustwin study registration`: thesis Tables 5.1-5.2 on twin cases.
+
+Each case is a twin scene (patient, pneumoperitoneum strength, tumour evolution, initial
+placement error) with the probe swept onto the liver (`ContactSweep`) until the
+ultrasound images the target tumour. The registration gets what a real system has (the
+annotations of `twin.annotations`, with pixel noise and gaps; LUP on the head mask; the
+US tumour mask) and is scored against the GT: base method (Algorithm 5 line 1), + contact
+(lines 1-4), + all terms (Algorithm 5). A full-tumour AR image is written per case.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from algorithms.lup import estimate_pose
+from algorithms.registration.base import ImageAnnotations, reg_prp_to_lap
+from algorithms.registration.metrics import landmark_error_px, tre_us_contour_mm, true_tre_mm
+from algorithms.registration.model import DeformableModel, PreopModel
+from algorithms.registration.refine import (
+    ProbeModel,
+    RefineOptions,
+    RefineResult,
+    UltrasoundObservation,
+    register,
+    theta_of,
+    xi_from_lup,
+)
+from algorithms.registration.terms import T_cam_us
+from scenarios.policies import ContactSweep
+from twin.annotations import AnnotationNoise, RegistrationCase, registration_case
+from twin.config import DeformationPreset, SceneConfig
+from twin.render import LaparoscopeRenderer
+from twin.sim import LaparoscopeCommand, Twin
+from twin.ultrasound.probe import UltrasoundProbe
+
+NOISE = AnnotationNoise(sigma_px=1.0, gap_fraction=0.1, n_gaps=2)
+LAPAROSCOPE = LaparoscopeCommand(insertion=0.07)  # the whole anterior liver in view
+
+
+@dataclass(frozen=True)
+class CaseSpec:
+    """One study case: patient seed (None: the default), deformation strength, tumour
+    scale (evolution), and the initial placement error (mm, deg) of the base method."""
+
+    name: str
+    patient_seed: int | None = None
+    strength: float = 1.0
+    tumour_scale: float = 1.0
+    init_error_mm: float = 0.0
+    init_error_deg: float = 0.0
+
+    @property
+    def evolution(self) -> bool:
+        return self.tumour_scale != 1.0
+
+
+CASES = (
+    CaseSpec("p0_pneumo"),
+    CaseSpec("p0_strong", strength=2.0),
+    CaseSpec("p0_far_off", init_error_mm=8.0, init_error_deg=6.0),
+    CaseSpec("p1_pneumo", patient_seed=1, strength=1.5),
+    CaseSpec("p0_evolution", tumour_scale=1.4),
+)
+QUICK = ("p0_pneumo", "p0_far_off")
+
+
+def make_case(spec: CaseSpec, seed: int, max_steps: int = 900
+              ) -> tuple[RegistrationCase, np.ndarray]:
+    """The registration case of `spec` and its laparoscopic RGB image."""
+    from twin.anatomy import generate_patient
+
+    patient = None if spec.patient_seed is None else generate_patient(spec.patient_seed)
+    cfg = SceneConfig(deformation=DeformationPreset.PNEUMOPERITONEUM,
+                      deformation_strength=spec.strength, tumour_scale=spec.tumour_scale)
+    twin = Twin(patient, cfg, seed=seed)
+    twin.set_laparoscope(LAPAROSCOPE)
+    # The most anterior tumour (preop +y), under the surface the probe sweeps, in a small
+    # loop over it so that the ultrasound plane cuts it.
+    target = int(np.argmax([t.centroid()[1] for t in twin.tumours_intraop]))
+    c = twin.tumours_intraop[target].centroid()
+    policy = ContactSweep(twin, centre_xz=(float(c[0]), float(c[2])), radii_xz=(0.006, 0.004))
+    probe = UltrasoundProbe(twin, seed=seed)
+    for i in range(max_steps):
+        twin.set_probe(policy(twin.time, twin.contact()[1], cfg.timestep))
+        twin.step()
+        if i % 5 == 4:
+            us = probe.frame()
+            if us.coupled and (us.tumour_ids == target).sum() > 400:
+                break
+    us = probe.frame()
+    with LaparoscopeRenderer(twin) as r:
+        frame = r.render()
+    rng = np.random.default_rng(np.random.SeedSequence([seed, len(spec.name)]))
+    return registration_case(twin, frame, us, target, noise=NOISE, rng=rng), frame.rgb
+
+
+def _perturbed(T: np.ndarray, spec: CaseSpec, rng: np.random.Generator) -> np.ndarray:
+    if spec.init_error_mm == 0 and spec.init_error_deg == 0:
+        return T
+    d = rng.normal(size=3)
+    a = rng.normal(size=3)
+    P = np.eye(4)
+    P[:3, :3] = Rotation.from_rotvec(np.radians(spec.init_error_deg) * a / np.linalg.norm(a)
+                                     ).as_matrix()
+    out = P @ T
+    out[:3, 3] = T[:3, 3] + spec.init_error_mm * 1e-3 * d / np.linalg.norm(d)
+    return out
+
+
+def _ar_image(rgb: np.ndarray, case: RegistrationCase, tumour_cam: np.ndarray,
+              show: bool) -> np.ndarray:
+    """Full-tumour AR: the registered tumour filled in green (red when AR should not be
+    shown), the GT tumour outline in white."""
+    img = rgb.copy()
+    over = img.copy()
+
+    def proj(X: np.ndarray) -> np.ndarray:
+        uv, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), case.K, case.dist)
+        return np.round(uv.reshape(-1, 2) * 16).astype(np.int32)
+
+    colour = (60, 220, 60) if show else (220, 60, 60)
+    for t in proj(tumour_cam)[case.tumour_faces]:
+        cv2.fillConvexPoly(over, t, colour, lineType=cv2.LINE_AA, shift=4)
+    img = cv2.addWeighted(over, 0.55, img, 0.45, 0.0)
+    gt = np.zeros(img.shape[:2], np.uint8)
+    for t in proj(case.gt_tumour_vertices)[case.tumour_faces]:
+        cv2.fillConvexPoly(gt, t, 1, shift=4)
+    contours, _ = cv2.findContours(gt, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(img, contours, -1, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
+
+
+def _scores(case: RegistrationCase, model: DeformableModel, res: RefineResult | None,
+            pose, ann: ImageAnnotations, us: UltrasoundObservation) -> dict:
+    tum = model.tumour(pose)
+    out = true_tre_mm(tum, case.gt_tumour_vertices)
+    marks = {k: model.landmark(k, pose) for k in case.landmarks}
+    out["landmark_px"] = landmark_error_px(
+        marks, {k: ann.points(k) for k in ("falciform", "ridge")}, case.K)
+    if res is not None:
+        th_gt = theta_of(case.gt_T_cam_head, res.xi)
+        out["theta_err_deg"] = float(abs(np.degrees(np.angle(np.exp(1j * (res.theta - th_gt))))))
+        out["e_err_mm"] = float(abs(res.e - case.gt_e) * 1e3)
+        if len(us.profile_px):
+            T = T_cam_us(res.xi, res.theta, res.e, us.T_head_us0)
+            p = us.profile_px * us.scale
+            X = np.column_stack([p, np.zeros(len(p))]) @ T[:3, :3].T + T[:3, 3]
+            out["tre_icp_mm"] = tre_us_contour_mm(X, tum, case.tumour_faces)["tre_mm"]
+        out["flags"] = list(res.flags)
+    return out
+
+
+def run_case(spec: CaseSpec, seed: int, out: Path) -> dict:
+    """Make one case, register it three ways, score, write its AR image."""
+    t0 = time.perf_counter()
+    case, rgb = make_case(spec, seed)
+    t_case = time.perf_counter() - t0
+    pre = PreopModel(case.liver_vertices, case.liver_faces, case.tet_nodes, case.tets,
+                     case.tumour_vertices, case.tumour_faces, case.landmarks)
+    model = DeformableModel(pre)
+    ann = ImageAnnotations(case.silhouette, case.falciform, case.ridge)
+    us = UltrasoundObservation(case.us_profile_px, case.us_scale, case.T_head_us0)
+    probe = ProbeModel(case.probe_radius, case.head_length, case.transducer_length,
+                       case.us_start)
+    T0 = _perturbed(case.T_cam_preop_nominal, spec,
+                    np.random.default_rng(np.random.SeedSequence([seed, 7, len(spec.name)])))
+    t1 = time.perf_counter()
+    lup = estimate_pose(case.mask_head, case.K, case.dist, radius=case.probe_radius)
+    row: dict = {"case": spec.name, "evolution": spec.evolution, "lup_ok": lup.ok,
+                 "us_tumour": bool(len(case.us_profile_px)), "case_seconds": t_case}
+    o = RefineOptions(seed=seed)
+    base = reg_prp_to_lap(model, ann, case.K, T0, o.base)
+    row["base"] = {**_scores(case, model, None, base.pose, ann, us), "ok": base.ok,
+                   "seconds": base.seconds}
+    if not lup.ok or not base.ok:
+        row["reason"] = lup.reason or base.reason
+        return row
+    keep = np.isin(lup.labels, ["line+", "line-", "cap"])
+    xi0 = xi_from_lup(lup.tip, lup.axis)
+    args = (model, ann, case.K, T0, lup.contour[keep], xi0, us, probe)
+    contact = register(*args, options=RefineOptions(max_rounds=0, seed=seed), base=base)
+    row["contact"] = _scores(case, model, contact, contact.pose, ann, us)
+    full = register(*args, options=o, base=base)
+    row["all"] = {**_scores(case, model, full, full.pose, ann, us),
+                  "rounds": full.rounds, "show_ar": full.show_ar}
+    row["seconds"] = time.perf_counter() - t1
+    row["all"]["seconds"] = full.seconds
+    cv2.imwrite(str(out / f"{spec.name}_ar.png"),
+                cv2.cvtColor(_ar_image(rgb, case, full.tumour_cam, full.show_ar),
+                             cv2.COLOR_RGB2BGR))
+    return row
+
+
+def _in_mean(row: dict) -> bool:
+    """Means are over the cases without tumour evolution whose US image shows the tumour."""
+    return not row["evolution"] and row.get("us_tumour", True)
+
+
+def _pct(a: float, b: float) -> str:
+    return f"{100.0 * (b - a) / a:+.0f}%" if a > 0 else "n/a"
+
+
+def format_table(rows: list[dict]) -> str:
+    """Rows as thesis Table 5.1: base true TRE (centroid, mm), then % change per variant."""
+    ok = [r for r in rows if "all" in r]
+    head = "".ljust(12) + "".join(r["case"][:12].rjust(14) for r in ok) + "mean*".rjust(10)
+    lines = [head]
+    mean_rows = [r for r in ok if _in_mean(r)]
+
+    def mean(key: str, field: str = "centroid_mm") -> float:
+        v = [r[key][field] for r in mean_rows if field in r[key]]
+        return float(np.mean(v)) if v else float("nan")
+
+    lines.append("Base (mm)".ljust(12) + "".join(f"{r['base']['centroid_mm']:14.2f}" for r in ok)
+                 + f"{mean('base'):10.2f}")
+    for key, label in (("contact", "+ Contact"), ("all", "+ All")):
+        lines.append(label.ljust(12) + "".join(
+            _pct(r["base"]["centroid_mm"], r[key]["centroid_mm"]).rjust(14) for r in ok)
+            + _pct(mean("base"), mean(key)).rjust(10))
+    lines.append("All (mm)".ljust(12) + "".join(f"{r['all']['centroid_mm']:14.2f}" for r in ok)
+                 + f"{mean('all'):10.2f}")
+    th = "".join(f"{r['all']['theta_err_deg']:14.1f}" for r in ok)
+    lines.append("theta (deg)".ljust(12) + th + f"{mean('all', 'theta_err_deg'):10.1f}")
+    lines.append("e (mm)".ljust(12) + "".join(f"{r['all']['e_err_mm']:14.2f}" for r in ok)
+                 + f"{mean('all', 'e_err_mm'):10.2f}")
+    lines.append("time (s)".ljust(12) + "".join(f"{r['seconds']:14.1f}" for r in ok))
+    lines.append("* mean over the cases without tumour evolution and with the tumour in the US "
+                 "image; TRE = true centroid distance")
+    return "\n".join(lines)
+
+
+def study_registration(out: Path, quick: bool = False, seed: int = 0) -> dict:
+    """Run the registration study; write `registration_study.json`, the table and AR images.
+
+    Args:
+        out: output folder (created). quick: the two cases of `QUICK` instead of all five.
+        seed: textures, speckle, annotation noise, initial-error and DE seeds.
+
+    Returns:
+        {"cases": per-case rows (true TRE centroid / surface mm, landmark px, theta and e
+        errors, ICP TRE, flags, costs per round, times), "mean": the means over the cases
+        without tumour evolution, "table": the formatted table}.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    specs = [c for c in CASES if not quick or c.name in QUICK]
+    rows = [run_case(s, seed, out) for s in specs]
+    good = [r for r in rows if "all" in r and _in_mean(r)]
+    mean = {}
+    for key in ("base", "contact", "all"):
+        for f in ("centroid_mm", "surface_mm", "theta_err_deg", "e_err_mm", "tre_icp_mm"):
+            v = [r[key][f] for r in good if f in r[key]]
+            if v:
+                mean[f"{key}_{f}"] = float(np.mean(v))
+    if good:
+        mean["seconds"] = float(np.mean([r["seconds"] for r in good]))
+    table = format_table(rows)
+    result = {"cases": rows, "mean": mean, "table": table, "seed": seed, "quick": quick}
+    (out / "registration_study.json").write_text(json.dumps(result, indent=2, default=float))
+    (out / "registration_table.txt").write_text(table + "\n")
+    print(table)
+    return result

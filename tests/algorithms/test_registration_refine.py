@@ -1,0 +1,75 @@
+"""Algorithm 5 (refine.register): reports for degenerate inputs, and a run without a tumour."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from algorithms.registration.base import BaseOptions, ImageAnnotations
+from algorithms.registration.geometry import head_pose, xi_from_axis
+from algorithms.registration.model import DeformableModel, PreopModel
+from algorithms.registration.refine import (
+    ProbeModel,
+    RefineOptions,
+    UltrasoundObservation,
+    register,
+    theta_of,
+)
+from algorithms.spherocylinder import silhouette_contour
+from twin.anatomy import default_patient, tetrahedralize
+from twin.annotations import liver_silhouette, visible_polyline
+
+K = np.array([[617.5, 0.0, 479.5], [0.0, 617.5, 269.5], [0.0, 0.0, 1.0]])
+SIZE = (960, 540)
+T_NOMINAL = np.eye(4)
+T_NOMINAL[:3, :3] = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # proper: det +1
+T_NOMINAL[:3, 3] = [0.0, 0.0, 0.25]
+T_HEAD_US0 = np.array([[0.0, 1, 0, 0.005], [0, 0, -1, 0], [-1, 0, 0, -0.001], [0, 0, 0, 1]])
+FAST = RefineOptions(max_rounds=1, gn_iterations=3,
+                     base=BaseOptions(rigid_iterations=5, deform_iterations=3))
+
+
+@pytest.fixture(scope="module")
+def setup():
+    p = default_patient()
+    vol = tetrahedralize(p.liver, target_nodes=1600)
+    pre = PreopModel(p.liver.vertices, p.liver.faces, vol.nodes, vol.tets,
+                     p.tumours[0].vertices, p.tumours[0].faces, dict(p.landmarks))
+    model = DeformableModel(pre, n_controls=200)
+    V = p.liver.vertices @ T_NOMINAL[:3, :3].T + T_NOMINAL[:3, 3]
+    marks = {k: v @ T_NOMINAL[:3, :3].T + T_NOMINAL[:3, 3] for k, v in p.landmarks.items()}
+    ann = ImageAnnotations(liver_silhouette(V, p.liver.faces, K, SIZE),
+                           visible_polyline(marks["falciform"], V, p.liver.faces, K, SIZE),
+                           visible_polyline(marks["ridge"], V, p.liver.faces, K, SIZE))
+    # A probe lying 1 mm above the liver's nearest point, along the image x axis.
+    k = int(np.argmin(V[:, 2]))
+    tip = V[k] + np.array([0.0, 0.0, -0.006])
+    xi = xi_from_axis(tip, np.array([1.0, 0.0, 0.0]))
+    sil = silhouette_contour(tip, head_pose(xi, 0.0)[:3, 2], 0.005, 0.030, K)
+    return model, ann, xi, sil.outline
+
+
+def test_failed_base_is_reported(setup) -> None:
+    model, ann, xi, contour = setup
+    us = UltrasoundObservation(np.zeros((0, 2)), np.array([1e-4, 1e-4]), T_HEAD_US0)
+    res = register(model, ImageAnnotations(), K, T_NOMINAL, contour, xi, us, options=FAST)
+    assert not res.ok and res.reason == "base: no_silhouette"
+    assert not res.show_ar
+    np.testing.assert_array_equal(res.pose.T(), T_NOMINAL)
+
+
+def test_no_ultrasound_tumour_is_flagged_and_theta_faces_the_liver(setup) -> None:
+    model, ann, xi, contour = setup
+    us = UltrasoundObservation(np.zeros((0, 2)), np.array([1e-4, 1e-4]), T_HEAD_US0)
+    res = register(model, ann, K, T_NOMINAL, contour, xi, us, ProbeModel(), FAST)
+    assert res.ok and "no_us_tumour" in res.flags
+    assert res.e == 0.0
+    # The transducer (+x of the head) faces the liver, which lies at +z (away from the camera).
+    x_head = head_pose(res.xi, res.theta)[:3, 0]
+    assert x_head[2] > 0.9
+    back = theta_of(head_pose(res.xi, res.theta), res.xi)
+    assert np.cos(back - res.theta) == pytest.approx(1.0, abs=1e-12)
+    assert -np.pi <= res.theta <= np.pi
+    assert set(res.rounds[0]) == {"C1", "C2", "C3", "C4", "C5", "C6"}
+    assert res.rounds[0]["C3"] < 0.1  # the contour is the model's own outline
+    assert res.tumour_cam.shape == model.preop.tumour_vertices.shape

@@ -1,0 +1,51 @@
+"""The registration study and bench: table formatting, case perturbation, a slow end-to-end run."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from scenarios.studies.registration import CASES, CaseSpec, _perturbed, format_table
+
+
+def _row(name: str, base: float, contact: float, full: float, evolution: bool = False) -> dict:
+    scores = {"theta_err_deg": 4.0, "e_err_mm": 0.5}
+    return {"case": name, "evolution": evolution, "seconds": 12.0,
+            "base": {"centroid_mm": base}, "contact": {"centroid_mm": contact, **scores},
+            "all": {"centroid_mm": full, **scores}}
+
+
+def test_table_gives_changes_from_the_base_and_excludes_evolution_from_the_mean() -> None:
+    rows = [_row("a", 10.0, 8.0, 5.0), _row("b", 20.0, 20.0, 10.0),
+            _row("evo", 10.0, 30.0, 30.0, evolution=True), {"case": "failed", "base": {}}]
+    t = format_table(rows)
+    lines = t.splitlines()
+    assert "failed" not in lines[0] and "evo" in lines[0]
+    assert lines[1].split()[-1] == "15.00"  # the mean base TRE of a and b only
+    assert lines[2].split()[2:] == ["-20%", "+0%", "+200%", "-7%"]  # "+ Contact" is 2 words
+    assert lines[3].split()[2:] == ["-50%", "-50%", "+200%", "-50%"]
+
+
+def test_cases_cover_the_issue_and_perturbation_has_the_asked_size() -> None:
+    assert any(c.evolution for c in CASES) and any(c.patient_seed for c in CASES)
+    assert any(c.init_error_mm > 0 for c in CASES)
+    T = np.eye(4)
+    T[:3, 3] = [0.0, 0.0, 0.2]
+    spec = CaseSpec("x", init_error_mm=8.0, init_error_deg=6.0)
+    P = _perturbed(T, spec, np.random.default_rng(0))
+    assert np.linalg.norm(P[:3, 3] - T[:3, 3]) == pytest.approx(0.008)
+    angle = np.degrees(np.arccos((np.trace(P[:3, :3]) - 1) / 2))
+    assert angle == pytest.approx(6.0)
+    assert _perturbed(T, CaseSpec("y"), np.random.default_rng(0)) is T
+
+
+@pytest.mark.slow
+def test_quick_study_runs_end_to_end(tmp_path) -> None:
+    from scenarios.studies.registration import study_registration
+
+    r = study_registration(tmp_path, quick=True, seed=0)
+    assert len(r["cases"]) == 2
+    assert all("all" in c for c in r["cases"])
+    assert (tmp_path / "p0_pneumo_ar.png").exists()
+    assert r["mean"]["base_centroid_mm"] < 10.0
+    assert r["mean"]["seconds"] < 60.0

@@ -1,0 +1,118 @@
+"""Image annotations from GT and the registration case gathered from a twin."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from twin.annotations import (
+    AnnotationNoise,
+    liver_silhouette,
+    perturb,
+    project_pinhole,
+    registration_case,
+    tumour_profile,
+    visible_polyline,
+)
+from twin.ultrasound.probe import UltrasoundProbe
+
+K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
+SIZE = (640, 480)
+_S = trimesh.creation.icosphere(subdivisions=4)
+R, C = 0.04, np.array([0.01, -0.005, 0.25])
+V = np.asarray(_S.vertices) * R + C
+F = np.asarray(_S.faces, dtype=np.int64)
+
+
+def test_pinhole_projection() -> None:
+    uv = project_pinhole(np.array([[0.1, -0.05, 0.5]]), K)
+    np.testing.assert_allclose(uv, [[320 + 120, 240 - 60]])
+
+
+def test_silhouette_of_a_sphere_is_its_image_circle() -> None:
+    lines = liver_silhouette(V, F, K, SIZE, spacing_px=3.0)
+    assert len(lines) == 1
+    pts = lines[0]
+    # Exact image of a sphere: a conic; at this small off-axis angle within 1 px of the
+    # circle of radius f tan(asin(R/|C|)) about the image of the centre.
+    rad = 600 * np.tan(np.arcsin(R / np.linalg.norm(C)))
+    centre = project_pinhole(C[None], K)[0]
+    d = np.linalg.norm(pts - centre, axis=1)
+    assert np.abs(d - rad).max() < 1.5
+    assert np.linalg.norm(np.diff(pts, axis=0), axis=1).mean() == pytest.approx(3.0, rel=0.1)
+
+
+def test_silhouette_drops_the_image_border() -> None:
+    moved = V + [0.09, 0.0, 0.0]  # partly out of the image on the right
+    lines = liver_silhouette(moved, F, K, SIZE)
+    pts = np.vstack(lines)
+    assert pts[:, 0].max() < SIZE[0] - 4
+    assert len(liver_silhouette(V + [0, 0, -1.0], F, K, SIZE)) == 0  # behind the camera
+
+
+def test_visible_polyline_front_and_back() -> None:
+    a = np.linspace(-1.0, 1.0, 30)
+    front = C + R * np.column_stack([np.sin(a), np.zeros(30), -np.cos(a)])  # facing the camera
+    back = C + R * np.column_stack([np.sin(a), np.zeros(30), np.cos(a)])
+    f = visible_polyline(front, V, F, K, SIZE, spacing_px=2.0)
+    assert len(f) == 1 and len(f[0]) > 20
+    assert visible_polyline(back, V, F, K, SIZE) == []
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.0, 3.0), st.floats(0.0, 0.5))
+def test_perturb_is_seeded_and_has_the_asked_noise_and_gaps(seed: int, sigma: float,
+                                                             gaps: float) -> None:
+    line = np.column_stack([np.arange(400.0), np.zeros(400)])
+    noise = AnnotationNoise(sigma_px=sigma, gap_fraction=gaps, n_gaps=2)
+    a = perturb([line], noise, np.random.default_rng(seed))
+    b = perturb([line], noise, np.random.default_rng(seed))
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    kept = sum(len(x) for x in a)
+    assert 400 * (1 - gaps) - 4 <= kept <= 400
+    if sigma > 0.5:
+        y = np.concatenate([x[:, 1] for x in a])
+        assert np.std(y) == pytest.approx(sigma, rel=0.3)
+
+
+def test_tumour_profile_of_a_disc() -> None:
+    m = np.zeros((100, 120), bool)
+    yy, xx = np.mgrid[:100, :120]
+    m[(xx - 60) ** 2 + (yy - 40) ** 2 <= 15**2] = True
+    p = tumour_profile(m)
+    np.testing.assert_allclose(p.mean(0), [60, 40], atol=0.5)
+    np.testing.assert_allclose(np.linalg.norm(p - [60, 40], axis=1), 15, atol=1.0)
+    assert tumour_profile(np.zeros((10, 10), bool)).shape == (0, 2)
+
+
+def test_registration_case_from_the_twin(twin, renderer) -> None:
+    twin.reset()
+    frame = renderer.render()
+    us = UltrasoundProbe(twin).frame()
+    case = registration_case(twin, frame, us, 0)
+    # The default start: probe in the air, so no tumour in the ultrasound image.
+    assert case.us_profile_px.shape == (0, 2)
+    assert case.mask_head.shape == (case.image_size[1], case.image_size[0])
+    assert len(case.silhouette) >= 1
+    # Noise-free landmarks lie on the projected GT landmark polylines.
+    for name in ("falciform", "ridge"):
+        for line in getattr(case, name):
+            gt = project_pinhole(case.gt_landmarks[name], case.K)
+            d = np.min(np.linalg.norm(line[:, None] - gt[None], axis=2), axis=1)
+            seg = np.linalg.norm(np.diff(gt, axis=0), axis=1).max()
+            assert d.max() <= seg / 2 + 0.5
+    # Silhouette points lie on the image of the GT surface (within the vertex spacing).
+    uv = project_pinhole(case.gt_liver_vertices, case.K)
+    sil = np.vstack(case.silhouette)
+    d = np.min(np.linalg.norm(sil[:, None] - uv[None], axis=2), axis=1)
+    assert np.median(d) < 3.0
+    # Without deformation the GT surface is the nominal placement of the preop model.
+    T = case.T_cam_preop_nominal
+    nominal = case.liver_vertices @ T[:3, :3].T + T[:3, 3]
+    assert np.linalg.norm(nominal - case.gt_liver_vertices, axis=1).mean() < 2e-3
+    noisy = registration_case(twin, frame, us, 0, noise=AnnotationNoise(2.0, 0.2),
+                              rng=np.random.default_rng(1))
+    assert sum(map(len, noisy.silhouette)) < sum(map(len, case.silhouette))
