@@ -24,6 +24,7 @@ __all__ = [
     "looks_end_on",
     "orient_axis",
     "project",
+    "project_py",
     "reclassify",
     "reclassify_codes",
 ]
@@ -47,13 +48,36 @@ def end_side(cap_px: FloatArray, line_px_mean: FloatArray, centre: FloatArray, u
     Robust where `orient_axis` is not: it needs no 3D tangency points, only which end of the
     strip the cap's pixels lie at.
     """
-    ahead = project(centre + 1e-3 * u0, K) - project(centre, K)
-    a0, a1 = ahead.tolist()
+    Kl, c = K.tolist(), centre.tolist()
+    a0, a1 = _image_step(Kl, c, _along(c, u0.tolist(), 1e-3))
     nrm = math.hypot(a0, a1)
     if not nrm > 0:
         return 0.0
-    c0, c1 = (cap_px.sum(axis=0) / cap_px.shape[0] - line_px_mean).tolist()
+    c0, c1 = (np.ones(cap_px.shape[0]) @ cap_px / cap_px.shape[0] - line_px_mean).tolist()
     return (c0 * a0 + c1 * a1) / nrm
+
+
+def _along(p: list[float], d: list[float], s: float) -> list[float]:
+    """p + s d for 3-vectors as Python floats."""
+    return [p[0] + s * d[0], p[1] + s * d[1], p[2] + s * d[2]]
+
+
+def project_py(Kl: list[list[float]], X: list[float]) -> tuple[float, float]:
+    """`project` in Python floats: K as nested lists, X a 3-list."""
+    (k00, k01, k02), (k10, k11, k12), (k20, k21, k22) = Kl
+    x, y, z = X
+    w = k20 * x + k21 * y + k22 * z
+    return (k00 * x + k01 * y + k02 * z) / w, (k10 * x + k11 * y + k12 * z) / w
+
+
+def _dot2(p: tuple[float, float], h0: float, h1: float) -> float:
+    return p[0] * h0 + p[1] * h1
+
+
+def _image_step(Kl: list[list[float]], X: list[float], Y: list[float]) -> tuple[float, float]:
+    """Image of Y minus image of X (px)."""
+    (u0, v0), (u1, v1) = project_py(Kl, X), project_py(Kl, Y)
+    return u1 - u0, v1 - v0
 
 
 def looks_end_on(P: FloatArray, tol_px: float) -> bool:
@@ -77,17 +101,18 @@ def cap_is_seen(cap_px: FloatArray, tip: FloatArray, axis: FloatArray, m1: Float
     (tip (3,) m, axis (3,), plane normals m1, m2 (3,), cam frame)."""
     # A real cap lies ahead of the lines' tangency points and spans the strip between them; a
     # few stray points inside the strip can fit a far, spurious sphere but do neither.
-    t1, t2 = project(tip + radius * m1, K), project(tip + radius * m2, K)
-    ahead = project(tip + 1e-3 * axis, K) - project(tip, K)
-    across = t2 - t1
-    width = math.hypot(*across.tolist())
-    h0, h1 = ahead.tolist()
+    Kl, t = K.tolist(), tip.tolist()
+    t1 = project_py(Kl, _along(t, m1.tolist(), radius))
+    t2 = project_py(Kl, _along(t, m2.tolist(), radius))
+    h0, h1 = _image_step(Kl, t, _along(t, axis.tolist(), 1e-3))
+    a0, a1 = t2[0] - t1[0], t2[1] - t1[1]
+    width = math.hypot(a0, a1)
     if width < 1e-9 or not (math.isfinite(h0) and math.isfinite(h1)):
         return False
     # (p - t) . ahead = p . ahead - t . ahead: one product for both tangency points.
-    pa = cap_px @ ahead
-    front = pa - max(float(t1 @ ahead), float(t2 @ ahead)) > -math.hypot(h0, h1)
-    c = cap_px @ (across / width)
+    pa = cap_px @ np.array([h0, h1])
+    front = pa > max(t1[0] * h0 + t1[1] * h1, t2[0] * h0 + t2[1] * h1) - math.hypot(h0, h1)
+    c = cap_px @ np.array([a0 / width, a1 / width])
     spread = float(c.max() - c.min())
     return bool(np.count_nonzero(front) / front.size >= 0.8 and spread >= coverage * width)
 
@@ -135,42 +160,52 @@ def reclassify_codes(P: FloatArray, hom: FloatArray, rays: FloatArray, K: FloatA
     thr = max(o.line_threshold_px, o.cap_threshold_px)
     l_plus, l_minus = (lines[0], lines[1]) if first_is_plus else (lines[1], lines[0])
     keep_back = np.zeros(P.shape[0], bool)
+    Kl = K.tolist()
     for _ in range(o.reclassify_rounds):
         m_plus, m_minus = interpretation_normal(l_plus, K), interpretation_normal(l_minus, K)
-        tip_px = project(tip, K)
-        ahead = project(tip + 1e-3 * axis, K) - tip_px
-        if math.hypot(*ahead.tolist()) < 1e-9:
+        # Projections in Python floats (a numpy call on a (3,) array costs as much).
+        t, mp, mm = tip.tolist(), m_plus.tolist(), m_minus.tolist()
+        h0, h1 = _image_step(Kl, t, _along(t, axis.tolist(), 1e-3))
+        if math.hypot(h0, h1) < 1e-9:
             return None
-        res_p = np.abs(hom @ l_plus)
-        res_m = np.abs(hom @ l_minus)
-        res_c = np.abs(cap_residuals(rays, tip[None, :], radius)[0]) * focal
+        res = hom @ np.array([l_plus, l_minus]).T  # (N, 2) distances to both lines
+        np.abs(res, out=res)
+        res_p, res_m = res[:, 0], res[:, 1]
+        res_c = cap_residuals(rays, tip[None, :], radius)[0]
+        np.abs(res_c, out=res_c)
+        res_c *= focal
         near_plus = res_p <= res_m
         # (P - t) . ahead = P . ahead - t . ahead: one product of P for all tangency points.
-        pa = P @ ahead
-        t_plus = float(project(tip + radius * m_plus, K) @ ahead)
-        t_minus = float(project(tip + radius * m_minus, K) @ ahead)
+        pa = P @ np.array([h0, h1])
+        t_plus = _dot2(project_py(Kl, _along(t, mp, radius)), h0, h1)
+        t_minus = _dot2(project_py(Kl, _along(t, mm, radius)), h0, h1)
         beyond = pa > np.where(near_plus, t_plus, t_minus)
+        base = free & ~beyond
         if back is not None:
-            b_plus = float(project(back + radius * m_plus, K) @ ahead)
-            b_minus = float(project(back + radius * m_minus, K) @ ahead)
+            bk = back.tolist()
+            b_plus = _dot2(project_py(Kl, _along(bk, mp, radius)), h0, h1)
+            b_minus = _dot2(project_py(Kl, _along(bk, mm, radius)), h0, h1)
             behind = pa < np.where(near_plus, b_plus, b_minus)
-            res_b = np.abs(cap_residuals(rays, back[None, :], radius)[0]) * focal
-            keep_back = free & behind & (res_b <= thr)
+            res_b = cap_residuals(rays, back[None, :], radius)[0]
+            np.abs(res_b, out=res_b)
+            keep_back = free & behind & (res_b <= thr / focal)
+            base &= ~behind
+            cap = free & ~keep_back & beyond & (res_c <= thr)
         else:
-            behind = np.zeros(P.shape[0], bool)
-        cap = free & ~keep_back & beyond & (res_c <= thr)
-        lp = free & ~behind & ~beyond & near_plus & (res_p <= thr)
-        lm = free & ~behind & ~beyond & ~near_plus & (res_m <= thr)
+            cap = free & beyond & (res_c <= thr)
+        lp = base & near_plus & (res_p <= thr)
+        lm = base & ~near_plus & (res_m <= thr)
         if (min(np.count_nonzero(lp), np.count_nonzero(lm)) < o.min_line_inliers
                 or np.count_nonzero(cap) < o.min_cap_inliers):
             return None
-        new_p, new_m = fit_line_tls(P[lp]), fit_line_tls(P[lm])
+        new_p = fit_line_tls(P.compress(lp, axis=0))
+        new_m = fit_line_tls(P.compress(lm, axis=0))
         if new_p is None or new_m is None:
             return None
         l_plus = new_p if new_p[:2] @ l_plus[:2] > 0 else -new_p
         l_minus = new_m if new_m[:2] @ l_minus[:2] > 0 else -new_m
         m_plus, m_minus = interpretation_normal(l_plus, K), interpretation_normal(l_minus, K)
-        new_tip = fit_hemisphere_npt(rays[cap], m_plus, m_minus, radius)
+        new_tip = fit_hemisphere_npt(rays.compress(cap, axis=0), m_plus, m_minus, radius)
         if new_tip is None:
             return None
         u0 = cross(m_plus, m_minus)

@@ -63,16 +63,29 @@ def _empty(reason: str, num_blobs: int = 0, area: float = 0.0) -> MaskContour:
 _ROT = np.array([1.0, -1.0])
 
 
-def _outward_normals(P: FloatArray, idx: NDArray[np.int64], k: int) -> FloatArray:
-    """Unit outward normals at P[idx] of the closed polygon P, by central differences."""
-    T = P.take(idx + k, axis=0, mode="wrap") - P.take(idx - k, axis=0, mode="wrap")
-    n = T[:, ::-1] * _ROT  # (T_v, -T_u)
-    nrm = np.sqrt(np.einsum("ij,ij->i", n, n))
-    n /= np.where(nrm > 0, nrm, 1.0)[:, None]
-    # A simple closed curve's rotated tangents point all outwards or all inwards.
-    c = P[idx]
-    if np.vdot(n, c - c.mean(axis=0)) < 0:
-        n = -n
+def _outward_normals(P: FloatArray, idx: NDArray[np.int64], k: int,
+                     signed_area: float | None = None) -> FloatArray:
+    """Unit outward normals at P[idx] of the closed polygon P, by central differences.
+
+    `signed_area` (the shoelace area of P, as `cv2.contourArea(P, oriented=True)` gives it),
+    when known, orients them: (T_v, -T_u) points outwards on a polygon of positive area.
+    """
+    T = P.take(idx + k, axis=0, mode="wrap")
+    T -= P.take(idx - k, axis=0, mode="wrap")
+    nrm = np.hypot(T[:, 0], T[:, 1])
+    nrm[nrm == 0] = 1.0
+    n = np.empty_like(T)
+    np.divide(T[:, 1], nrm, out=n[:, 0])
+    np.divide(T[:, 0], nrm, out=n[:, 1])
+    np.negative(n[:, 1], out=n[:, 1])  # (T_v, -T_u) / |T|
+    if signed_area is None or signed_area == 0:
+        # A simple closed curve's rotated tangents point all outwards or all inwards.
+        c = P.take(idx, axis=0)
+        flip = np.vdot(n, c - np.ones(c.shape[0]) @ c / c.shape[0]) < 0
+    else:
+        flip = signed_area < 0
+    if flip:
+        np.negative(n, out=n)
     return n
 
 
@@ -132,28 +145,35 @@ def extract_contour(mask: NDArray, mode: ContourMode = ContourMode.EDGE_CORRECTE
     contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return _empty("empty_mask")
-    # Pixel area of a blob ~ polygon area through border centres + half its border length.
-    areas = np.array([cv2.contourArea(c) + 0.5 * len(c) + 1.0 for c in contours])
-    big = areas >= min_blob_area_px
-    nb = int(np.count_nonzero(big))
-    i = int(areas.argmax())
+    # Pixel area of a blob ~ polygon area through border centres + half its border length. The
+    # signed (shoelace) area also gives the orientation of the border.
+    signed = [cv2.contourArea(c, True) for c in contours]
+    areas = [abs(a) + 0.5 * len(c) + 1.0 for a, c in zip(signed, contours, strict=True)]
+    nb = sum(a >= min_blob_area_px for a in areas)
+    i = max(range(len(areas)), key=areas.__getitem__)
     if areas[i] < min_area_px:
         return _empty("mask_too_small", nb, float(areas[i]))
     if nb > 1:
         return _empty("several_blobs", nb, float(areas[i]))
-    full = contours[i][:, 0, :].astype(np.float64)
-    stride = max(int(step), int(np.ceil(full.shape[0] / max_points)), 1)
-    idx = np.arange(0, full.shape[0], stride)
-    P = full[idx]
+    ci = contours[i][:, 0, :]
+    full = ci.astype(np.float64)
+    stride = max(int(step), -(-full.shape[0] // max_points), 1)
     h, w = binary.shape
-    on_border = (P[:, 0] <= 0) | (P[:, 1] <= 0) | (P[:, 0] >= w - 1) | (P[:, 1] >= h - 1)
+    x0, y0, bw, bh = cv2.boundingRect(ci)
+    if x0 > 0 and y0 > 0 and x0 + bw < w and y0 + bh < h:
+        on_border = np.zeros(-(-full.shape[0] // stride), bool)  # the blob is off the border
+    else:
+        cs = ci[::stride]
+        on_border = (cs[:, 0] <= 0) | (cs[:, 1] <= 0) | (cs[:, 0] >= w - 1) | (cs[:, 1] >= h - 1)
+    P = full[::stride]
     if valid is not None:
         v = np.asarray(valid, dtype=np.uint8)
         if v.shape == binary.shape:
             inner = cv2.erode(v, np.ones((3, 3), np.uint8), iterations=2)
             on_border |= inner[P[:, 1].astype(np.intp), P[:, 0].astype(np.intp)] == 0
     if mode is not ContourMode.PIXEL_CENTRES and full.shape[0] > 2 * normal_span:
-        n = _outward_normals(full, idx, normal_span)
+        idx = np.arange(0, full.shape[0], stride)
+        n = _outward_normals(full, idx, normal_span, signed[i])
         if mode is ContourMode.SUBPIXEL and soft is not None:
             P = _subpixel_shift(P, n, soft)
         else:
@@ -161,6 +181,8 @@ def extract_contour(mask: NDArray, mode: ContourMode = ContourMode.EDGE_CORRECTE
             shift = np.maximum(a[:, 0], a[:, 1])
             shift *= 0.5
             P = P + shift[:, None] * n
+    else:
+        P = np.ascontiguousarray(P)
     return MaskContour(P, on_border, nb, float(areas[i]), None)
 
 

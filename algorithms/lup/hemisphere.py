@@ -91,15 +91,20 @@ def _scaled_rays_2pt(a: FloatArray, ds: FloatArray, dm: FloatArray
 
 def _valid_centres(t: FloatArray, ok: NDArray[np.bool_], radius: float) -> FloatArray:
     # `centre_from_scaled_ray` for the valid rows only (those of `ok` that give a cone): the
-    # RANSAC drops the others anyway, so no NaN rows are built.
+    # RANSAC drops the others anyway, so no NaN rows are built. With lambda = 1/|t| and
+    # lambda = cos a - sin a, sin a = (sqrt(2 - lambda^2) - lambda) / 2, so the centre
+    # t r / (|t| sin a) is t * 2r / (sqrt(2 |t|^2 - 1) - 1): the same number as through
+    # asin and sin (to rounding), in fewer array operations.
     n2 = np.einsum("ij,ij->i", t, t)
-    ok &= (n2 > (1.0 + 1e-15) ** 2) & (t[:, 2] > 0.0)
-    t, n2 = t[ok], n2[ok]
-    nt = np.sqrt(n2)
-    alpha = np.arcsin(1.0 - 1.0 / n2)
-    alpha *= 0.5
-    scale = radius / np.sin(alpha) / nt
-    return t * scale[:, None]
+    ok &= n2 > (1.0 + 1e-15) ** 2
+    ok &= t[:, 2] > 0.0
+    if not ok.all():
+        t, n2 = t.compress(ok, axis=0), n2.compress(ok)
+    n2 *= 2.0
+    n2 -= 1.0
+    den = np.sqrt(n2, out=n2)
+    den -= 1.0
+    return t * (2.0 * radius / den)[:, None]
 
 
 def fit_hemisphere_npt(rays: FloatArray, m_plus: FloatArray, m_minus: FloatArray,
@@ -121,7 +126,8 @@ def fit_hemisphere_npt(rays: FloatArray, m_plus: FloatArray, m_minus: FloatArray
     # without stacking: A = 2 S + n_w (m+ m+^T + m- m-^T) + sum_i (s_i m^T + m s_i^T), m = m+ + m-.
     # The 3x3 algebra is in Python floats, which is cheaper than numpy calls on (3,) arrays.
     if weights is None:
-        sw, nw = rays.sum(axis=0).tolist(), float(rays.shape[0])
+        # ones @ rays = rays.sum(axis=0), 5x cheaper than a reduction over axis 0.
+        sw, nw = (np.ones(rays.shape[0]) @ rays).tolist(), float(rays.shape[0])
         S = (rays.T @ rays).tolist()
     else:
         w = np.asarray(weights, np.float64)
@@ -196,12 +202,20 @@ def cap_residuals(rays: FloatArray, centres: FloatArray, radius: float) -> Float
     Returns:
         (M, N): angle(ray, centre) - asin(radius / |centre|); positive outside the silhouette.
     """
+    if centres.shape[0] == 1:
+        # One sphere: its direction and cone angle in Python floats, a (N,) product.
+        c0, c1, c2 = centres[0].tolist()
+        d = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+        cosang = rays @ np.array([c0 / d, c1 / d, c2 / d])
+        # (ndarray.clip with out= costs half of np.minimum + np.maximum)
+        cosang.clip(-1.0, 1.0, out=cosang)
+        # arccos is accurate to ~eps/sin(angle), 1e-14 rad at the > 0.5 deg cones of a cap.
+        out = np.arccos(cosang, out=cosang)
+        out -= math.asin(min(radius / d, 1.0))
+        return out[None, :]
     d = np.sqrt(np.einsum("ij,ij->i", centres, centres))
     cosang = (centres / d[:, None]) @ rays.T
-    # np.clip's Python wrapper costs more than the work here: clip with the ufuncs in place.
-    np.minimum(cosang, 1.0, out=cosang)
-    np.maximum(cosang, -1.0, out=cosang)
-    # arccos is accurate to ~eps/sin(angle), 1e-14 rad at the > 0.5 deg cones of a visible cap.
+    cosang.clip(-1.0, 1.0, out=cosang)
     out = np.arccos(cosang, out=cosang)
     out -= np.arcsin(np.minimum(radius / d, 1.0))[:, None]
     return out
@@ -222,18 +236,29 @@ class HemisphereEstimator:
         self.rays, self.m_plus, self.m_minus, self.radius = rays, m_plus, m_minus, radius
         self._rays_plus = rays + m_plus
         self._dm = m_minus - m_plus
+        d0, d1, d2 = self._dm.tolist()
+        self._dm_cross = np.array([[0.0, d2, -d1], [-d2, 0.0, d0], [d1, -d0, 0.0]])
 
     @property
     def num_data(self) -> int:
         return self.rays.shape[0]
 
     def generate(self, samples: NDArray[np.int64]) -> FloatArray:
+        # `_scaled_rays_2pt` with row `take`s (cheaper than fancy indexing) and the
+        # cross-product matrix of dm built once.
         i, j = samples[:, 0], samples[:, 1]
-        t, ok = _scaled_rays_2pt(self._rays_plus[i], self.rays[j] - self.rays[i], self._dm)
-        return _valid_centres(t, ok, self.radius)
+        ds = self.rays.take(j, axis=0)
+        ds -= self.rays.take(i, axis=0)
+        tu = ds @ self._dm_cross
+        det = np.einsum("ij,ij->i", self._rays_plus.take(i, axis=0), tu)
+        ok = np.abs(det) > 1e-10
+        tu /= np.where(ok, det, 1.0)[:, None]
+        return _valid_centres(tu, ok, self.radius)
 
     def residuals(self, models: FloatArray) -> FloatArray:
-        return np.abs(cap_residuals(self.rays, models, self.radius))
+        r = cap_residuals(self.rays, models, self.radius)
+        return np.abs(r, out=r)
 
     def refine(self, model: FloatArray, inliers: NDArray[np.bool_]) -> FloatArray | None:
-        return fit_hemisphere_npt(self.rays[inliers], self.m_plus, self.m_minus, self.radius)
+        return fit_hemisphere_npt(self.rays.compress(inliers, axis=0), self.m_plus, self.m_minus,
+                                  self.radius)

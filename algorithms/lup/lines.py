@@ -25,9 +25,12 @@ def fit_line_tls(points: FloatArray) -> FloatArray | None:
     Returns:
         (3,) line (a, b, c) with a^2 + b^2 = 1.
     """
-    if points.shape[0] < 2:
+    n = points.shape[0]
+    if n < 2:
         return None
-    mu = points.sum(axis=0) / points.shape[0]  # = points.mean(axis=0), without its overhead
+    # = points.mean(axis=0): a product with ones is 5x cheaper than a reduction over axis 0.
+    mu = np.ones(n) @ points
+    mu /= n
     d = points - mu
     (sxx, sxy), (_, syy) = (d.T @ d).tolist()
     if sxx + syy <= 1e-18:
@@ -45,8 +48,14 @@ def interpretation_normal(line: FloatArray, K: FloatArray) -> FloatArray:
     With this normal, sign(m . X) = sign(l . [u, v, 1]) for a point X in front of the camera
     that projects to (u, v), so outward image lines give outward plane normals.
     """
-    m = K.T @ line
-    return m / math.sqrt(m @ m)
+    (k00, k01, k02), (k10, k11, k12), (k20, k21, k22) = K.tolist()
+    l0, l1, l2 = line.tolist()
+    # K^T l in Python floats: cheaper than two numpy calls on (3,) arrays.
+    m0 = k00 * l0 + k10 * l1 + k20 * l2
+    m1 = k01 * l0 + k11 * l1 + k21 * l2
+    m2 = k02 * l0 + k12 * l1 + k22 * l2
+    nm = math.sqrt(m0 * m0 + m1 * m1 + m2 * m2)
+    return np.array([m0 / nm, m1 / nm, m2 / nm])
 
 
 def line_extent(line: FloatArray, points: FloatArray) -> float:
@@ -80,23 +89,31 @@ class LineEstimator:
         return self.points.shape[0]
 
     def generate(self, samples: NDArray[np.int64]) -> FloatArray:
-        p, q = self.points[samples[:, 0]], self.points[samples[:, 1]]
-        dx, dy = q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]
-        nrm = np.hypot(dx, dy)
-        ok = nrm > 1e-9
-        inv = 1.0 / np.where(ok, nrm, 1.0)
+        # l = p x q for homogeneous p, q, then l / |(l_0, l_1)|: 1-D `take`s of contiguous
+        # coordinates are 5x cheaper than fancy indexing of (N, 2) rows.
+        x, y = self._hom_t[0], self._hom_t[1]
+        i, j = samples[:, 0], samples[:, 1]
+        xi, yi, xj, yj = x.take(i), y.take(i), x.take(j), y.take(j)
         out = np.empty((samples.shape[0], 3))
-        out[:, 0] = -dy * inv
-        out[:, 1] = dx * inv
-        out[:, 2] = -(out[:, 0] * p[:, 0] + out[:, 1] * p[:, 1])
-        return out if ok.all() else out[ok]
+        a, b, c = out[:, 0], out[:, 1], out[:, 2]
+        np.subtract(yi, yj, out=a)
+        np.subtract(xj, xi, out=b)
+        np.multiply(xi, yj, out=c)
+        xj *= yi
+        c -= xj
+        nrm = np.hypot(a, b)
+        ok = nrm > 1e-9
+        if not ok.all():
+            out, nrm = out[ok], nrm[ok]
+        out /= nrm[:, None]
+        return out
 
     def residuals(self, models: FloatArray) -> FloatArray:
         out = models @ self._hom_t
         return np.abs(out, out=out)
 
     def refine(self, model: FloatArray, inliers: NDArray[np.bool_]) -> FloatArray | None:
-        line = fit_line_tls(self.points[inliers])
+        line = fit_line_tls(self.points.compress(inliers, axis=0))
         if line is None:
             return None
         return line if line[:2] @ model[:2] >= 0 else -line

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg.lapack import dposv
 
 from algorithms.lup.hemisphere import cap_residuals
 
@@ -41,7 +42,7 @@ def perturb_axis(axis: FloatArray, m: FloatArray, v: FloatArray, w_m: float,
     """Axis rotated by w_m about m (moves it along -v) and w_v about v (along +m), to first order
     exactly, then renormalised."""
     a = axis - w_m * v + w_v * m
-    return a / np.linalg.norm(a)
+    return a / math.sqrt(a @ a)
 
 
 def cross(a: FloatArray, b: FloatArray) -> FloatArray:
@@ -121,10 +122,16 @@ def _residuals_sorted(X: FloatArray, rays: FloatArray, n1: int, n2: int, radius:
     return out
 
 
+# A Gauss-Newton step below these is taken without evaluating there. Steps shrink by 10-200x
+# an iteration near the optimum (measured on the bench's masks), so the pose is left within
+# ~0.5 um and ~1e-5 rad of the fixed point: under 1 % of the estimate's own errors
+# (0.1 mm, 3e-3 rad on exact masks), for one evaluation fewer in most poses.
+_CONVERGED_M, _CONVERGED_RAD = 5e-6, 1e-4
 _STEPS = np.array([1e-7, 1e-7, 1e-7, 1e-6, 1e-6])
 _ZERO2 = np.zeros(2)
 _STEP_T, _STEP_W = float(_STEPS[0]), float(_STEPS[3])
 _INV_STEPS = 1.0 / _STEPS
+_INV_STEPS_LIST = _INV_STEPS.tolist()
 
 
 def _tangent_planes_py(t: tuple[float, float, float], a: tuple[float, float, float],
@@ -154,20 +161,22 @@ class _Problem:
     def __init__(self, rays: FloatArray, kind: NDArray[np.int8], radius: float,
                  frame: tuple[FloatArray, FloatArray, FloatArray]) -> None:
         # Transposed, (3, n_block), so that residuals of all probes are one (6, N) product.
-        self.line_p = np.ascontiguousarray(rays[kind == 1].T)
-        self.line_m = np.ascontiguousarray(rays[kind == -1].T)
-        self.cap = np.ascontiguousarray(rays[kind == 0].T)
-        self.k = self.line_p.shape[1] + self.line_m.shape[1]
+        srt = rays.take(self.order(kind), axis=0).T
+        n1 = int(np.count_nonzero(kind == 1))
+        self.k = n1 + int(np.count_nonzero(kind == -1))
+        self.line_p = np.ascontiguousarray(srt[:, :n1])
+        self.line_m = np.ascontiguousarray(srt[:, n1:self.k])
+        self.cap = np.ascontiguousarray(srt[:, self.k:])
         self.n = rays.shape[0]
         self.radius = float(radius)
         self.set_frame(frame)
 
     def set_frame(self, frame: tuple[FloatArray, FloatArray, FloatArray]) -> None:
-        self.frame = tuple(tuple(float(c) for c in f) for f in frame)
+        self.frame = tuple(tuple(f.tolist()) for f in frame)
 
     def order(self, kind: NDArray[np.int8]) -> NDArray[np.intp]:
         """Indices of the original rays in the sorted order."""
-        return np.argsort(_RANK[kind + 1], kind="stable")
+        return np.argsort(_RANK.take(kind + 1), kind="stable")
 
     def evaluate(self, x: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(N,) residuals (rad) at x and the (5, N) transposed Jacobian, in the sorted order."""
@@ -184,37 +193,56 @@ class _Problem:
             nb = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2)
             axes.append((b0 / nb, b1 / nb, b2 / nb))
         ax0 = axes[0]
-        tips = ((t0, t1, t2), (t0 + h, t1, t2), (t0, t1 + h, t2), (t0, t1, t2 + h))
-        probes = (*zip(tips, (ax0,) * 4, strict=True), (tips[0], axes[1]), (tips[0], axes[2]))
-        n, k, r = self.n, self.k, self.radius
-        R = np.empty((6, n))
-        mps, mms, bad = [], [], []
-        zero = (0.0, 0.0, 0.0)
-        for j, (t, a) in enumerate(probes):
-            planes = _tangent_planes_py(t, a, r)
-            if planes is None:
-                bad.append(j)
-                planes = (zero, zero)
-            mps.append(planes[0])
-            mms.append(planes[1])
+        tip = (t0, t1, t2)
+        tips = (tip, (t0 + h, t1, t2), (t0, t1 + h, t2), (t0, t1, t2 + h))
+        r = self.radius
+        planes = [_tangent_planes_py(tips[0], ax0, r), _tangent_planes_py(tips[1], ax0, r),
+                  _tangent_planes_py(tips[2], ax0, r), _tangent_planes_py(tips[3], ax0, r),
+                  _tangent_planes_py(tip, axes[1], r), _tangent_planes_py(tip, axes[2], r)]
+        n, k = self.n, self.k
         n1 = self.line_p.shape[1]
-        R[:, :n1] = np.array(mps) @ self.line_p
-        R[:, n1:k] = np.array(mms) @ self.line_m
-        if bad:
-            R[bad, :k] = _BIG
+        out = np.empty((6, n))  # row 0: residuals; rows 1-5: the transposed Jacobian
+        if None not in planes:
+            # Line residuals are linear in the plane normals: the difference quotients of the
+            # normals times the rays are the Jacobian rows, one (6, 3) x (3, n) product a block.
+            (p0, q0) = planes[0]
+            rows_p, rows_m = [p0], [q0]
+            for (pi, qi), inv in zip(planes[1:], _INV_STEPS_LIST, strict=True):
+                rows_p.append(((pi[0] - p0[0]) * inv, (pi[1] - p0[1]) * inv,
+                               (pi[2] - p0[2]) * inv))
+                rows_m.append(((qi[0] - q0[0]) * inv, (qi[1] - q0[1]) * inv,
+                               (qi[2] - q0[2]) * inv))
+            out[:, :n1] = np.array(rows_p) @ self.line_p
+            out[:, n1:k] = np.array(rows_m) @ self.line_m
+        else:
+            # A probe without tangent planes: residual _BIG for its line points.
+            zero = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+            pl = [zero if q is None else q for q in planes]
+            R = np.empty((6, k))
+            R[:, :n1] = np.array([q[0] for q in pl]) @ self.line_p
+            R[:, n1:] = np.array([q[1] for q in pl]) @ self.line_m
+            R[[j for j, q in enumerate(planes) if q is None]] = _BIG
+            out[0, :k] = R[0]
+            np.subtract(R[1:], R[0], out=out[1:, :k])
+            out[1:, :k] *= _INV_STEPS[:, None]
         if n > k:
-            C = np.array(tips[:4])
-            d = np.sqrt(np.einsum("ij,ij->i", C, C))
-            cosang = (C / d[:, None]) @ self.cap
-            np.minimum(cosang, 1.0, out=cosang)
-            np.maximum(cosang, -1.0, out=cosang)
-            cap = R[:, k:]
-            np.subtract(np.arccos(cosang), np.arcsin(np.minimum(r / d, 1.0))[:, None],
-                        out=cap[:4])
-            cap[4:] = cap[0]
-        JT = R[1:] - R[0]
-        JT *= _INV_STEPS[:, None]
-        return R[0], JT
+            # Cap residuals angle(s, c) - asin(r / |c|) at the four tips; the rotations do not
+            # move the sphere, so their Jacobian rows are zero.
+            cn, asn = [], []
+            for c0, c1, c2 in tips:
+                d = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+                cn.append((c0 / d, c1 / d, c2 / d))
+                asn.append(math.asin(min(r / d, 1.0)))
+            cosang = np.array(cn) @ self.cap
+            cosang.clip(-1.0, 1.0, out=cosang)
+            cap = np.arccos(cosang, out=cosang)
+            cap -= np.array(asn)[:, None]
+            out[0, k:] = cap[0]
+            jt = out[1:4, k:]
+            np.subtract(cap[1:], cap[0], out=jt)
+            jt *= _INV_STEPS[0]
+            out[4:, k:] = 0.0
+        return out[0], out[1:]
 
 
 def silhouette_jacobian(tip: FloatArray, axis: FloatArray, rays: FloatArray,
@@ -261,6 +289,36 @@ def _huber_weights(r_px: FloatArray, k: float) -> FloatArray:
     return k / np.maximum(np.abs(r_px), k)
 
 
+def _solve_spd(A: FloatArray, b: FloatArray) -> FloatArray | None:
+    """x of A x = b for symmetric positive definite (5, 5) A, None when singular.
+
+    LAPACK's Cholesky solver directly: np.linalg.solve's wrapper costs 7x more than the work.
+    A matrix that is not positive definite (rank-deficient J) goes to np.linalg.solve, as before.
+    """
+    _, x, info = dposv(A, b)
+    if info == 0:
+        return x
+    try:
+        return np.linalg.solve(A, b)
+    except np.linalg.LinAlgError:
+        return None
+
+
+def _inv_spd(A: FloatArray) -> FloatArray:
+    """Inverse of symmetric positive definite (5, 5) A (Cholesky solve of A X = I); NaN where
+    singular."""
+    _, X, info = dposv(A, _EYE5)
+    if info == 0:
+        return X
+    try:
+        return np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        return np.full(A.shape, np.nan)
+
+
+_EYE5 = np.eye(5)
+
+
 def refine_pose(rays: FloatArray, kind: NDArray[np.int8], tip0: FloatArray, axis0: FloatArray,
                 radius: float, focal_px: float, huber_px: float = 1.0,
                 max_iterations: int = 10) -> RefinedPose:
@@ -290,54 +348,57 @@ def refine_pose(rays: FloatArray, kind: NDArray[np.int8], tip0: FloatArray, axis
     w = _huber_weights(r, kh)
     cost = float((w * r) @ r)
     iterations, lam = 0, 1e-3
-    eye = np.eye(5)
+    A = None  # J^T W J at the current (r, JT, w), once built
     for _ in range(max_iterations):
         iterations += 1
         JW = JT * w
         A, g = JW @ JT.T, JW @ r
         improved = converged = False
-        dA = A * eye
-        dA += 1e-30 * eye
+        dA = A * _EYE5
+        dA += 1e-30 * _EYE5
         for _ in range(6):
-            try:
-                dx = -np.linalg.solve(A + lam * dA, g)
-            except np.linalg.LinAlgError:
+            dx = _solve_spd(A + lam * dA, g)
+            if dx is None:
                 break
-            if np.abs(dx[:3]).max() < 1e-6 and np.abs(dx[3:]).max() < 1e-5:
-                # Converged: take the last (sub-micrometre) step without evaluating there; the
+            d0, d1, d2, d3, d4 = dx.tolist()
+            if (max(abs(d0), abs(d1), abs(d2)) < _CONVERGED_M
+                    and max(abs(d3), abs(d4)) < _CONVERGED_RAD):
+                # Converged: take the last (micrometre) step without evaluating there; the
                 # residuals and Jacobian of the previous point serve for the covariance.
-                x, improved, converged = x + dx, True, True
+                x, improved, converged = x - dx, True, True
                 break
-            rn, JTn = prob.evaluate(x + dx)
+            xn = x - dx
+            rn, JTn = prob.evaluate(xn)
             wn = _huber_weights(rn, kh)
             cn = float((wn * rn) @ rn)
             if cn <= cost:
-                x, r, JT, w, cost, improved = x + dx, rn, JTn, wn, cn, True
+                x, r, JT, w, cost, improved = xn, rn, JTn, wn, cn, True
+                A = None
                 lam = max(lam * 0.3, 1e-9)
                 break
             lam *= 10.0
         if not improved or converged:
             break
     tip, a0 = x[:3].copy(), axis
-    axis = perturb_axis(axis, m, v, x[3], x[4])
-    if np.abs(x[3:]).max() > 1e-4:
+    x3, x4 = x[3:].tolist()
+    axis = perturb_axis(axis, m, v, x3, x4)
+    if max(abs(x3), abs(x4)) > 1e-4:
         # Express the covariance in the frame of the final axis, not the starting one: with
         # b = axis0 - w_m v0 + w_v m0 and the final frame (m1, v1), the rotations w' about it
         # relate to w by dw = T^-1 dw', T = [[v1.v0, -v1.m0], [-m1.v0, m1.m0]] / |b|, so the
         # Jacobian's rotation rows become T^-T J_w (no evaluation in the new frame needed).
         m1, v1 = axis_frame(tip, axis)
-        b = a0 - x[3] * v + x[4] * m
+        b = a0 - x3 * v + x4 * m
         nb = math.sqrt(b @ b)
         t00, t01, t10, t11 = v1 @ v / nb, -(v1 @ m) / nb, -(m1 @ v) / nb, m1 @ m / nb
         det = t00 * t11 - t01 * t10
         JT = JT.copy()
         JT[3:] = np.array([[t11, -t10], [-t01, t00]]) @ JT[3:] / det  # T^-T J_w
+        A = None
     dof = max(rays.shape[0] - 5, 1)
-    s2 = float((w * r) @ r) / dof
-    try:
-        cov = s2 * np.linalg.inv((JT * w) @ JT.T)
-    except np.linalg.LinAlgError:
-        cov = np.full((5, 5), np.nan)
-    rc = r[w >= 1.0]
+    # cost = (w r) . r at the current point, and A, when still current, is J^T W J there.
+    cov = _inv_spd((JT * w) @ JT.T if A is None else A)
+    cov *= cost / dof
+    rc = r.compress(w >= 1.0)
     rms = math.sqrt(rc @ rc / rc.size) * focal_px if rc.size else float("nan")
     return RefinedPose(tip=tip, axis=axis, cov=cov, rms_px=rms, iterations=iterations)

@@ -3,11 +3,14 @@
 Masks are exact 960x540 renders of the 5 mm spherocylinder (algorithms.spherocylinder) at
 seeded random poses, so the figures do not depend on the twin. Everything runs in one
 process pinned to one CPU, with OpenCV's thread pool off; each figure is the best of a few
-repeats of a loop over all poses, which is what a shared machine lets one compare.
+repeats of a loop over all poses, which is what a shared machine lets one compare. `*_per_s`
+are wall-clock rates; `*_cpu_per_s` count only the CPU time of the process, which on a
+loaded machine (see `load_average`) excludes the waits for the core.
 """
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
 
@@ -44,16 +47,19 @@ def _random_poses(n: int, rng: np.random.Generator) -> list[tuple[np.ndarray, np
     return out
 
 
-def _best_rate(fn: Callable[[int], object], n: int, repeats: int) -> float:
+def _best_rate(fn: Callable[[int], object], n: int, repeats: int) -> tuple[float, float]:
+    """(calls/s by wall clock, calls/s by this thread's CPU time), each the best of `repeats`
+    loops over range(n). On a loaded machine the CPU-time rate leaves out the time the
+    process waited for its core, so it varies less between runs than the wall-clock one."""
     fn(0)  # warm-up (caches, first-call imports)
-    best = np.inf
+    best, best_cpu = np.inf, np.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         for i in range(n):
             fn(i)
         best = min(best, time.perf_counter() - t0)
-    return n / best
-
+        best_cpu = min(best_cpu, time.thread_time() - c0)
+    return n / best, n / max(best_cpu, 1e-9)
 
 
 def bench_lup(quick: bool = False) -> dict:
@@ -87,6 +93,7 @@ def bench_lup(quick: bool = False) -> dict:
         cap_rays.append(r / np.linalg.norm(r, axis=1, keepdims=True))
     thr = 1.5 / F
 
+    load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     with one_core() as pinned:
         g = np.random.default_rng(1)
 
@@ -121,8 +128,10 @@ def bench_lup(quick: bool = False) -> dict:
             "cap_ellipse_wong_per_s": _best_rate(
                 lambda i: sphere_from_ellipse(cap_px[i], K, RADIUS), n_poses, repeats),
         }
-    out: dict = {k: round(v, 1) for k, v in rates.items()}
-    out.update({k.replace("_per_s", "_ms"): round(1e3 / v, 4) for k, v in rates.items()})
+    wall = {k: v[0] for k, v in rates.items()}
+    out: dict = {k: round(v, 1) for k, v in wall.items()}
+    out.update({k.replace("_per_s", "_ms"): round(1e3 / v, 4) for k, v in wall.items()})
+    out.update({k.replace("_per_s", "_cpu_per_s"): round(v[1], 1) for k, v in rates.items()})
     out.update({
         "image_wh": [W, H],
         "focal_px": F,
@@ -131,6 +140,9 @@ def bench_lup(quick: bool = False) -> dict:
         "repeats": repeats,
         "mean_contour_points": float(np.mean([len(c.points) for c in contours])),
         "mean_cap_points": float(np.mean([len(c) for c in cap_px])),
+        # 1-min load average before and after the timing: the other processes on the machine
+        "load_average": [round(load_before, 2),
+                         round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None],
         **machine_info(pinned),
     })
     return out
