@@ -25,14 +25,20 @@ BENCHES = {
     "us": ("scenarios.bench.us", "bench_us"),
     "env": ("scenarios.bench.env", "bench_env"),
     "tracking": ("scenarios.bench.tracking", "bench_tracking"),
+    "registration": ("scenarios.bench.registration", "bench_registration"),
 }
 STUDIES = {
     "lup": ("scenarios.studies.lup", "study_lup"),
     "tracking": ("scenarios.studies.tracking", "study_tracking"),
+    "registration": ("scenarios.studies.registration", "study_registration"),
 }
 # Commands with their own arguments: name -> module with `add_arguments(parser)` and
 # `run(args) -> int`. The module must import quickly (heavy imports inside `run`).
-COMMANDS: dict[str, str] = {}
+COMMANDS: dict[str, str] = {
+    "record": "scenarios.record",
+    "regress": "scenarios.regress",
+    "soak": "scenarios.soak",
+}
 
 
 def _load(module: str, name: str):
@@ -53,20 +59,6 @@ def _cmd_study(args: argparse.Namespace) -> int:
     out = args.out or f"out/study_{args.name}"
     table = _load(*STUDIES[args.name])(Path(out), quick=args.quick, seed=args.seed)
     print(json.dumps(table, indent=2) if args.json else f"study written to {out}")
-    return 0
-
-
-def _cmd_record(args: argparse.Namespace) -> int:
-    from scenarios.record import record
-    from scenarios.scenario import ScenarioError, load_scenario
-
-    try:
-        manifest = record(load_scenario(args.scenario), episodes=args.episodes,
-                          out_dir=Path(args.out), progress=True)
-    except ScenarioError as e:
-        print(f"lustwin record: {e}", file=sys.stderr)
-        return 2
-    print(f"recorded into {manifest.parent} (manifest: {manifest.name})")
     return 0
 
 
@@ -99,12 +91,6 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", action="store_true", help="print the table as JSON")
     s.set_defaults(func=_cmd_study)
-
-    r = sub.add_parser("record", help="record GT sequences of a scenario (resumable)")
-    r.add_argument("scenario", help="a scenario .toml file or a shipped scenario's name")
-    r.add_argument("--episodes", type=int, default=1)
-    r.add_argument("--out", required=True, help="dataset folder (created; resumed if present)")
-    r.set_defaults(func=_cmd_record)
 
     v = sub.add_parser("view", help="open the interactive MuJoCo viewer on the scene")
     v.add_argument("--seed", type=int, default=0)

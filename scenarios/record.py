@@ -1,53 +1,51 @@
-"""Dataset recording: GT sequences of a scenario on disk, and their reader.
+"""`lustwin record`: GT sequences of a scenario on disk (in parallel), and their reader.
 
 Layout (format `lustwin-gt`, version `FORMAT_VERSION`; docs/recording.md):
 
     OUT/manifest.json                 format, version, scenario, root seed, finished episodes
-    OUT/episode_0000/episode.json     this episode's seeds and counts; written last
+    OUT/episode_0000/episode.json     this episode's seeds, randomised values and counts
     OUT/episode_0000/gt.jsonl         one JSON object of numbers per frame
-    OUT/episode_0000/rgb/000000.png   laparoscope RGB              (stream "rgb")
-    OUT/episode_0000/masks/000000.png 0 none, 1 head, 2 shaft      (stream "masks")
-    OUT/episode_0000/depth/000000.npz depth float32 m, inf = none  (stream "depth")
-    OUT/episode_0000/bmode/000000.png B-mode uint8                 (stream "ultrasound")
-    OUT/episode_0000/labels/000000.npz us_labels, us_tumour_mask   (stream "labels")
+    OUT/episode_0000/rgb/000000.png   laparoscope RGB (or rgb.mp4)  (stream "rgb")
+    OUT/episode_0000/masks/000000.png 0 none, 1 head, 2 shaft       (stream "masks")
+    OUT/episode_0000/depth/000000.npz depth float32 m, inf = none   (stream "depth")
+    OUT/episode_0000/bmode/000000.png B-mode uint8 (or bmode.mp4)   (stream "ultrasound")
+    OUT/episode_0000/labels/000000.npz us_labels, us_tumour_mask    (stream "labels")
     OUT/episode_0000/geometry/000000.npz liver_vertices_cam, tumour_<i>_cam ("geometry")
 
-An episode is finished when its `episode.json` exists; a re-run skips finished
-episodes and redoes a folder without one. Nothing is pickled (`allow_pickle=False`).
+Each episode is recorded into a hidden `.episode_0000.partial` folder and renamed to
+`episode_0000` when it is complete, so an interruption loses only the episodes in
+flight; a re-run skips finished episodes and redoes the rest. Episodes run in a
+spawn-context process pool (one twin and one EGL context per process) or as Ray tasks.
+Nothing is pickled to disk (`allow_pickle=False`).
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import math
 import os
 import shutil
+import sys
+import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
-from tqdm import tqdm
 
-from scenarios.policies import ContactSweep
 from scenarios.scenario import (
+    FrameFormat,
     LeverMode,
     PolicyKind,
     Scenario,
+    ScenarioError,
     Stream,
     scenario_from_dict,
     scenario_to_dict,
 )
-from twin.anatomy import default_patient
-from twin.anatomy.generator import generate_patient
-from twin.camera import CameraIntrinsics
-from twin.config import SceneConfig
-from twin.gt import ground_truth, ultrasound_ground_truth
-from twin.render import LaparoscopeRenderer
-from twin.sim import Twin
-from twin.ultrasound import UltrasoundProbe
 
 FORMAT = "lustwin-gt"
 FORMAT_VERSION = 1
@@ -59,6 +57,8 @@ _SCALAR_FIELDS = ("frame", "time", "contact", "contact_force", "coupled", "coupl
                   "tumour_in_slice")
 _IMAGE_DIRS = {Stream.RGB: "rgb", Stream.MASKS: "masks", Stream.DEPTH: "depth",
                Stream.ULTRASOUND: "bmode", Stream.LABELS: "labels", Stream.GEOMETRY: "geometry"}
+# Streams that MP4 stores as one video per episode (lossy); the rest stay lossless.
+_VIDEO_STREAMS = (Stream.RGB, Stream.ULTRASOUND)
 
 
 @dataclass(frozen=True, slots=True)
@@ -90,11 +90,57 @@ class Episode:
 
 
 def episode_seeds(scenario: Scenario, index: int) -> dict[str, int]:
-    """Seeds of episode `index`: textures and speckle from `SeedSequence(seed, (index,))`."""
-    twin_seed, us_seed = np.random.SeedSequence(scenario.seed, spawn_key=(index,)
-                                                ).generate_state(2, np.uint32)
+    """Seeds of episode `index` from `SeedSequence(seed, (index,))`: textures, speckle and
+    the scenario's randomisation (the first two words as before randomisation existed)."""
+    twin_seed, us_seed, rand_seed = np.random.SeedSequence(
+        scenario.seed, spawn_key=(index,)).generate_state(3, np.uint32)
     return {"root": scenario.seed, "spawn_key": index, "twin": int(twin_seed),
-            "ultrasound": int(us_seed)}
+            "ultrasound": int(us_seed), "randomise": int(rand_seed)}
+
+
+def _front_tumour_xz(patient) -> tuple[float, float]:
+    """Preop (x, z) of the tumour nearest the right lobe's front (ContactSweep's centre)."""
+    c = np.array([t.vertices.mean(axis=0)[[0, 2]] for t in patient.tumours])
+    x, z = c[np.argmin(np.linalg.norm(c - np.array([0.025, 0.0]), axis=1))]
+    return float(x), float(z)
+
+
+def randomised_scenario(scenario: Scenario, seed: int, patient
+                        ) -> tuple[Scenario, dict[str, float]]:
+    """The episode's scenario with the `[randomise]` draws applied, and the draws.
+
+    Each randomised key is drawn uniformly, in the order of `RandomiseSpec`'s fields,
+    from `default_rng(seed)` (the episode's "randomise" seed); nothing is drawn when
+    no key is randomised, so such a scenario is unchanged.
+    """
+    rz = scenario.randomise
+    rng = np.random.default_rng(seed)
+    draws: dict[str, float] = {}
+    sc, pr, lp = scenario.scene, scenario.probe, scenario.laparoscope
+    if rz.force_target is not None:
+        draws["force_target"] = float(rng.uniform(*rz.force_target))
+        pr = dataclasses.replace(pr, force_target=draws["force_target"])
+    if rz.period is not None:
+        draws["period"] = float(rng.uniform(*rz.period))
+        pr = dataclasses.replace(pr, period=draws["period"])
+    if rz.centre_jitter is not None:
+        cx, cz = pr.centre_xz if pr.centre_xz is not None else _front_tumour_xz(patient)
+        dx, dz = rng.uniform(-rz.centre_jitter, rz.centre_jitter, 2)
+        draws["centre_x"], draws["centre_z"] = float(cx + dx), float(cz + dz)
+        pr = dataclasses.replace(pr, centre_xz=(draws["centre_x"], draws["centre_z"]))
+    if rz.laparoscope_jitter is not None:
+        dx, dy = rng.uniform(-rz.laparoscope_jitter, rz.laparoscope_jitter, 2)
+        draws["laparoscope_pivot_x"] = float(lp.pivot_x + dx)
+        draws["laparoscope_pivot_y"] = float(lp.pivot_y + dy)
+        lp = dataclasses.replace(lp, pivot_x=draws["laparoscope_pivot_x"],
+                                 pivot_y=draws["laparoscope_pivot_y"])
+    if rz.deformation_strength is not None:
+        draws["deformation_strength"] = float(rng.uniform(*rz.deformation_strength))
+        sc = dataclasses.replace(sc, deformation_strength=draws["deformation_strength"])
+    if rz.tumour_scale is not None:
+        draws["tumour_scale"] = float(rng.uniform(*rz.tumour_scale))
+        sc = dataclasses.replace(sc, tumour_scale=draws["tumour_scale"])
+    return dataclasses.replace(scenario, scene=sc, probe=pr, laparoscope=lp), draws
 
 
 def _write_json(path: Path, data: Any) -> None:
@@ -105,6 +151,8 @@ def _write_json(path: Path, data: Any) -> None:
 
 
 def _imwrite(path: Path, img: np.ndarray) -> None:
+    import cv2
+
     if not cv2.imwrite(str(path), img):
         raise OSError(f"could not write {path}")
 
@@ -120,21 +168,76 @@ def _gt_row(index: int, gt: dict[str, Any], us_fraction: float, tumour: bool) ->
     return row
 
 
-def _scene_config(scenario: Scenario) -> SceneConfig:
+def scene_config(scenario: Scenario):
+    """The twin's `SceneConfig` for `scenario` (intrinsics, deformation, tumour growth)."""
+    from twin.camera import CameraIntrinsics
+    from twin.config import SceneConfig
+
     sc = scenario.scene
     return SceneConfig(intrinsics=CameraIntrinsics.laparoscope(scale=sc.image_scale),
                        deformation=sc.deformation, deformation_strength=sc.deformation_strength,
                        tumour_scale=sc.tumour_scale)
 
 
-def _record_episode(scenario: Scenario, patient, index: int, folder: Path,
-                    bar: tqdm) -> dict[str, Any]:
-    """Run and write one episode into `folder` (empty); returns its `episode.json`."""
+class _Video:
+    """An H.264 MP4 of uint8 frames, padded by edge replication to even sizes (4:2:0
+    chroma needs them); the reader crops back to the size in episode.json."""
+
+    def __init__(self, path: Path, fps: float) -> None:
+        import imageio.v2 as imageio
+
+        self._w = imageio.get_writer(path, format="FFMPEG", fps=fps, codec="libx264",
+                                     quality=8, pixelformat="yuv420p", macro_block_size=1,
+                                     ffmpeg_log_level="error")
+
+    def append(self, img: np.ndarray) -> None:
+        if img.ndim == 2:
+            img = np.repeat(img[..., None], 3, axis=2)
+        h, w = img.shape[:2]
+        img = np.pad(img, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+        self._w.append_data(np.ascontiguousarray(img))
+
+    def close(self) -> None:
+        self._w.close()
+
+
+_PATIENTS: dict[int | None, Any] = {}
+
+
+def scenario_patient(seed: int | None):
+    """The scenario's patient, built once per process."""
+    if seed not in _PATIENTS:
+        from twin.anatomy import default_patient
+        from twin.anatomy.generator import generate_patient
+
+        _PATIENTS[seed] = default_patient() if seed is None else generate_patient(seed)
+    return _PATIENTS[seed]
+
+
+def record_episode(scenario: Scenario, index: int, folder: Path,
+                   on_frame: Callable[[], None] | None = None) -> dict[str, Any]:
+    """Run episode `index` of `scenario` and write it into the new folder `folder`.
+
+    Returns:
+        Its `episode.json` mapping (written by the caller, which makes the episode final).
+    """
+    from scenarios.policies import ContactSweep
+    from twin.gt import ground_truth, ultrasound_ground_truth
+    from twin.render import LaparoscopeRenderer
+    from twin.sim import Twin
+    from twin.ultrasound import UltrasoundProbe
+
     seeds = episode_seeds(scenario, index)
-    streams = scenario.record.streams
+    patient = scenario_patient(scenario.patient.seed)
+    scenario, draws = randomised_scenario(scenario, seeds["randomise"], patient)
+    rc = scenario.record
+    streams = rc.streams
+    mp4 = rc.frames is FrameFormat.MP4
+    folder.mkdir(parents=True)
     for s in streams:
-        (folder / _IMAGE_DIRS[s]).mkdir(parents=True)
-    cfg = _scene_config(scenario)
+        if not (mp4 and s in _VIDEO_STREAMS):
+            (folder / _IMAGE_DIRS[s]).mkdir()
+    cfg = scene_config(scenario)
     twin = Twin(patient=patient, config=cfg, seed=seeds["twin"])
     pr, lap = scenario.probe, scenario.laparoscope
     if pr.policy is not PolicyKind.CONTACT_SWEEP:  # the only policy today
@@ -143,52 +246,68 @@ def _record_episode(scenario: Scenario, patient, index: int, folder: Path,
                           centre_xz=pr.centre_xz, radii_xz=pr.radii_xz)
     probe = UltrasoundProbe(twin, seed=seeds["ultrasound"])
     dt = cfg.timestep
-    steps, n_frames = scenario.record.steps_per_frame, scenario.record.n_frames
+    steps, n_frames = rc.steps_per_frame, rc.n_frames
+    videos = {s: _Video(folder / f"{_IMAGE_DIRS[s]}.mp4", rc.frame_rate)
+              for s in _VIDEO_STREAMS if mp4 and s in streams}
     twin.set_laparoscope(lap.command(twin.time))
-    with LaparoscopeRenderer(twin, show_shaft=scenario.scene.show_shaft) as renderer, \
-            (folder / "gt.jsonl").open("w") as gt_file:
-        for k in range(n_frames):
-            for _ in range(steps):
-                t = twin.time
-                twin.set_laparoscope(lap.command(t))
-                cmd = policy(t, twin.contact()[1], dt)
-                if pr.lever_l2 is LeverMode.MOVED:
-                    l2 = pr.lever_l2_amplitude * math.sin(2 * math.pi * t / pr.lever_l2_period)
-                    cmd = dataclasses.replace(cmd, lever_l2=l2)
-                twin.set_probe(cmd)
-                twin.step()
-            frame = renderer.render()
-            us = probe.frame()
-            gt = ground_truth(twin, frame) | ultrasound_ground_truth(us)
-            name = f"{k:06d}"
-            if Stream.RGB in streams:
-                _imwrite(folder / "rgb" / f"{name}.png", frame.rgb[..., ::-1])
-            if Stream.MASKS in streams:
-                masks = frame.mask_head.astype(np.uint8) + 2 * frame.mask_shaft.astype(np.uint8)
-                _imwrite(folder / "masks" / f"{name}.png", masks)
-            if Stream.DEPTH in streams:
-                np.savez_compressed(folder / "depth" / f"{name}.npz", depth=frame.depth)
-            if Stream.ULTRASOUND in streams:
-                _imwrite(folder / "bmode" / f"{name}.png", us.bmode)
-            if Stream.LABELS in streams:
-                np.savez_compressed(folder / "labels" / f"{name}.npz", us_labels=us.labels,
-                                    us_tumour_mask=us.tumour_mask)
-            if Stream.GEOMETRY in streams:
-                tum = {f"tumour_{i}_cam": v for i, v in enumerate(gt["tumours_cam"])}
-                np.savez_compressed(folder / "geometry" / f"{name}.npz",
-                                    liver_vertices_cam=gt["liver_vertices_cam"], **tum)
-            row = _gt_row(k, gt, float(us.coupled_fraction), bool(us.tumour_mask.any()))
-            gt_file.write(json.dumps(row, allow_nan=False) + "\n")
-            bar.update(1)
+    try:
+        with LaparoscopeRenderer(twin, show_shaft=scenario.scene.show_shaft) as renderer, \
+                (folder / "gt.jsonl").open("w") as gt_file:
+            for k in range(n_frames):
+                for _ in range(steps):
+                    t = twin.time
+                    twin.set_laparoscope(lap.command(t))
+                    cmd = policy(t, twin.contact()[1], dt)
+                    if pr.lever_l2 is LeverMode.MOVED:
+                        l2 = pr.lever_l2_amplitude * math.sin(2 * math.pi * t
+                                                              / pr.lever_l2_period)
+                        cmd = dataclasses.replace(cmd, lever_l2=l2)
+                    twin.set_probe(cmd)
+                    twin.step()
+                frame = renderer.render()
+                us = probe.frame()
+                gt = ground_truth(twin, frame) | ultrasound_ground_truth(us)
+                _write_frame(folder, k, streams, videos, frame, us, gt)
+                row = _gt_row(k, gt, float(us.coupled_fraction), bool(us.tumour_mask.any()))
+                gt_file.write(json.dumps(row, allow_nan=False) + "\n")
+                if on_frame is not None:
+                    on_frame()
+    finally:
+        for v in videos.values():
+            v.close()
     intr = cfg.intrinsics
     return {"format": FORMAT, "format_version": FORMAT_VERSION, "index": index,
-            "scenario": scenario.name, "seeds": seeds, "frames": n_frames,
-            "frame_rate": scenario.record.frame_rate, "steps_per_frame": steps,
+            "scenario": scenario.name, "seeds": seeds, "randomised": draws,
+            "frames": n_frames, "frame_rate": rc.frame_rate, "steps_per_frame": steps,
             "timestep": dt, "image_size": [intr.width, intr.height],
             "us_size": [int(probe.geometry.n_u), int(probe.geometry.n_v)],
-            "streams": sorted(s.value for s in streams),
+            "streams": sorted(s.value for s in streams), "frame_format": rc.frames.value,
             "tumours": len(twin.tumours_intraop),
             "label_names": {str(k): v for k, v in probe.label_names.items()}}
+
+
+def _write_frame(folder: Path, k: int, streams, videos, frame, us, gt) -> None:
+    name = f"{k:06d}"
+    if Stream.RGB in videos:
+        videos[Stream.RGB].append(frame.rgb)
+    elif Stream.RGB in streams:
+        _imwrite(folder / "rgb" / f"{name}.png", frame.rgb[..., ::-1])
+    if Stream.MASKS in streams:
+        masks = frame.mask_head.astype(np.uint8) + 2 * frame.mask_shaft.astype(np.uint8)
+        _imwrite(folder / "masks" / f"{name}.png", masks)
+    if Stream.DEPTH in streams:
+        np.savez_compressed(folder / "depth" / f"{name}.npz", depth=frame.depth)
+    if Stream.ULTRASOUND in videos:
+        videos[Stream.ULTRASOUND].append(us.bmode)
+    elif Stream.ULTRASOUND in streams:
+        _imwrite(folder / "bmode" / f"{name}.png", us.bmode)
+    if Stream.LABELS in streams:
+        np.savez_compressed(folder / "labels" / f"{name}.npz", us_labels=us.labels,
+                            us_tumour_mask=us.tumour_mask)
+    if Stream.GEOMETRY in streams:
+        tum = {f"tumour_{i}_cam": v for i, v in enumerate(gt["tumours_cam"])}
+        np.savez_compressed(folder / "geometry" / f"{name}.npz",
+                            liver_vertices_cam=gt["liver_vertices_cam"], **tum)
 
 
 def _finished(folder: Path, scenario: Scenario) -> dict[str, Any] | None:
@@ -202,26 +321,90 @@ def _finished(folder: Path, scenario: Scenario) -> dict[str, Any] | None:
     return meta if ok else None
 
 
-def record(scenario: Scenario, episodes: int, out_dir: Path, progress: bool = True) -> Path:
+def _partial(out_dir: Path, index: int) -> Path:
+    return out_dir / f".episode_{index:04d}.partial"
+
+
+def _finish(out_dir: Path, index: int, meta: dict[str, Any]) -> None:
+    """Make a complete partial folder final: episode.json, then one rename."""
+    tmp = _partial(out_dir, index)
+    _write_json(tmp / "episode.json", meta)
+    final = out_dir / f"episode_{index:04d}"
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)
+
+
+# ---------------------------------------------------------------- workers
+def _pool_task(sdict: dict[str, Any], index: int, out_dir: str) -> dict[str, Any]:
+    """One episode in a pool worker (a spawned process: its own twin and EGL context)."""
+    scenario = scenario_from_dict(sdict)
+    return record_episode(scenario, index, _partial(Path(out_dir), index))
+
+
+def _bytes_task(sdict: dict[str, Any], index: int) -> tuple[dict[str, Any], dict[str, bytes]]:
+    """One episode recorded in a temporary folder, returned as (meta, {relpath: bytes}):
+    a Ray worker need not share a file system with the driver."""
+    scenario = scenario_from_dict(sdict)
+    with tempfile.TemporaryDirectory(prefix="lustwin-record-") as tmp:
+        folder = Path(tmp) / "episode"
+        meta = record_episode(scenario, index, folder)
+        files = {p.relative_to(folder).as_posix(): p.read_bytes()
+                 for p in sorted(folder.rglob("*")) if p.is_file()}
+    return meta, files
+
+
+def _unpack(out_dir: Path, index: int, files: dict[str, bytes]) -> None:
+    folder = _partial(out_dir, index)
+    for rel, data in files.items():
+        path = folder / rel
+        if ".." in Path(rel).parts or Path(rel).is_absolute():
+            raise ValueError(f"refusing the file name {rel!r} from a worker")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(data)
+
+
+def _import_ray():
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("--ray needs Ray: pip install 'lustwin[ray]' (the `ray` extra)"
+                           ) from None
+    return ray
+
+
+def record(scenario: Scenario, episodes: int, out_dir: Path, progress: bool = True,
+           workers: int | None = None, ray_address: str | None = None) -> Path:
     """Record `episodes` episodes of `scenario` into `out_dir`, resuming a previous run.
 
-    Episode i uses the seeds `episode_seeds(scenario, i)`, so a resumed or extended
-    dataset equals one recorded in a single run.
+    Episode i uses the seeds `episode_seeds(scenario, i)` and nothing else, so a
+    resumed, extended or parallel dataset equals one recorded in a single run.
 
     Args:
         scenario: the validated scenario.
         episodes: number of episodes (>= 1); finished ones already in `out_dir` are kept.
         out_dir: the dataset folder (created).
-        progress: show a tqdm progress bar of frames.
+        progress: show a tqdm progress bar (of frames in one process, else of episodes).
+        workers: local processes (a spawn-context pool); None: one per CPU core; 1
+            records in this process. Never more than the episodes left to record.
+        ray_address: run the episodes as Ray tasks on this cluster ("auto", "ray://...",
+            or "local" for a local `ray.init()`) instead of the local pool.
 
     Returns:
         The path of `out_dir/manifest.json`.
 
     Raises:
         ValueError: `out_dir` holds a dataset of another scenario or format version.
+        RuntimeError: `ray_address` is given and Ray is not installed.
     """
+    from tqdm import tqdm
+
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
+                                or workers < 1):
+        raise ValueError(f"workers must be an integer >= 1, got {workers!r}")
+    ray = _import_ray() if ray_address is not None else None
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest_path = out_dir / "manifest.json"
@@ -240,31 +423,126 @@ def record(scenario: Scenario, episodes: int, out_dir: Path, progress: bool = Tr
             todo.append(i)
         else:
             done[i] = meta
-    patient = None
+    for p in out_dir.glob(".episode_*.partial"):  # left by an interrupted run
+        shutil.rmtree(p)
+    for i in todo:  # an old-style partial episode (no episode.json): redo it
+        if (out_dir / f"episode_{i:04d}").exists():
+            shutil.rmtree(out_dir / f"episode_{i:04d}")
+
+    def finished(i: int, meta: dict[str, Any]) -> None:
+        _finish(out_dir, i, meta)
+        done[i] = meta
+        manifest["episodes"] = [_entry(done[j]) for j in sorted(done)]
+        _write_json(manifest_path, manifest)
+
+    n_workers = min(len(todo), workers or os.cpu_count() or 1)
     n = scenario.record.n_frames
-    with tqdm(total=len(todo) * n, desc=f"record {scenario.name}", unit="frame",
-              disable=not progress) as bar:
-        for i in todo:
-            if patient is None:
-                seed = scenario.patient.seed
-                patient = default_patient() if seed is None else generate_patient(seed)
-            folder = out_dir / f"episode_{i:04d}"
-            if folder.exists():  # a partial episode: redo it from scratch
-                shutil.rmtree(folder)
-            folder.mkdir()
-            meta = _record_episode(scenario, patient, i, folder, bar)
-            _write_json(folder / "episode.json", meta)
-            done[i] = meta
-            manifest["episodes"] = [_entry(done[j]) for j in sorted(done)]
-            _write_json(manifest_path, manifest)
+    if ray is not None and todo:
+        _record_ray(ray, ray_address, sdict, todo, out_dir, finished, progress, scenario.name)
+    elif n_workers <= 1:
+        with tqdm(total=len(todo) * n, desc=f"record {scenario.name}", unit="frame",
+                  disable=not progress) as bar:
+            for i in todo:
+                finished(i, record_episode(scenario, i, _partial(out_dir, i),
+                                           lambda: bar.update(1)))
+    else:
+        _record_pool(n_workers, sdict, todo, out_dir, finished, progress, scenario.name)
     manifest["episodes"] = [_entry(done[j]) for j in sorted(done)]
     _write_json(manifest_path, manifest)
     return manifest_path
 
 
+def _record_pool(n_workers: int, sdict, todo, out_dir: Path, finished, progress: bool,
+                 name: str) -> None:
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    from tqdm import tqdm
+
+    # spawn: an EGL context (or a half-initialised MuJoCo) does not survive a fork.
+    with ProcessPoolExecutor(n_workers, mp_context=mp.get_context("spawn")) as pool, \
+            tqdm(total=len(todo), desc=f"record {name} ({n_workers} processes)",
+                 unit="episode", disable=not progress) as bar:
+        futures = {pool.submit(_pool_task, sdict, i, str(out_dir)): i for i in todo}
+        try:
+            pending = set(futures)
+            while pending:
+                ready, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for f in ready:
+                    finished(futures[f], f.result())
+                    bar.update(1)
+        except BaseException:
+            # Finished episodes are already final; drop the queue, keep nothing partial.
+            for f in futures:
+                f.cancel()
+            raise
+
+
+def _record_ray(ray, address: str, sdict, todo, out_dir: Path, finished, progress: bool,
+                name: str) -> None:
+    from tqdm import tqdm
+
+    started_here = not ray.is_initialized()
+    if started_here:
+        ray.init(address=None if address == "local" else address,
+                 log_to_driver=False, include_dashboard=False)
+    try:
+        task = ray.remote(num_cpus=1)(_bytes_task)
+        refs = {task.remote(sdict, i): i for i in todo}
+        with tqdm(total=len(todo), desc=f"record {name} (ray)", unit="episode",
+                  disable=not progress) as bar:
+            pending = list(refs)
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                i = refs[ready[0]]
+                meta, files = ray.get(ready[0])
+                _unpack(out_dir, i, files)
+                finished(i, meta)
+                bar.update(1)
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
 def _entry(meta: dict[str, Any]) -> dict[str, Any]:
     return {"dir": f"episode_{meta['index']:04d}", "index": meta["index"],
-            "seeds": meta["seeds"], "frames": meta["frames"]}
+            "seeds": meta["seeds"], "randomised": meta.get("randomised", {}),
+            "frames": meta["frames"]}
+
+
+# -------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of `lustwin record`."""
+    parser.add_argument("scenario", help="a scenario .toml file or a shipped scenario's name")
+    parser.add_argument("--episodes", type=int, default=1)
+    parser.add_argument("--out", required=True,
+                        help="dataset folder (created; resumed if present)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="local processes (default: one per CPU core; 1: in this one)")
+    parser.add_argument("--ray", metavar="ADDRESS", default=None,
+                        help="run the episodes as Ray tasks on this cluster ('auto', "
+                             "'ray://host:10001', or 'local'); needs the `ray` extra")
+    parser.add_argument("--frames", choices=[f.value for f in FrameFormat], default=None,
+                        help="store RGB and B-mode frames as PNG or MP4 (default: the "
+                             "scenario's [record] frames)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """`lustwin record SCENARIO --episodes N --out DIR`."""
+    from scenarios.scenario import load_scenario
+
+    try:
+        scenario = load_scenario(args.scenario)
+        if args.frames is not None:
+            scenario = dataclasses.replace(scenario, record=dataclasses.replace(
+                scenario.record, frames=FrameFormat(args.frames)))
+        manifest = record(scenario, episodes=args.episodes, out_dir=Path(args.out),
+                          progress=True, workers=args.workers, ray_address=args.ray)
+    except (ScenarioError, RuntimeError, ValueError) as e:
+        print(f"lustwin record: {e}", file=sys.stderr)
+        return 2
+    print(f"recorded into {manifest.parent} (manifest: {manifest.name})")
+    return 0
 
 
 def load_dataset(out_dir: Path) -> tuple[Scenario, list[Path]]:
@@ -282,10 +560,23 @@ def _stack(paths: list[Path], read) -> np.ndarray:
 
 
 def _png(path: Path) -> np.ndarray:
+    import cv2
+
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise OSError(f"could not read {path}")
     return img
+
+
+def _video(path: Path, frames: int, height: int, width: int) -> np.ndarray:
+    """(frames, height, width, 3) uint8 frames of an episode's MP4, cropped of padding."""
+    import imageio.v2 as imageio
+
+    with imageio.get_reader(path, format="FFMPEG") as reader:
+        out = np.stack([f[:height, :width] for f in reader])
+    if len(out) != frames:
+        raise ValueError(f"{path}: {len(out)} frames for {frames}")
+    return out
 
 
 def _npz(path: Path) -> dict[str, np.ndarray]:
@@ -323,14 +614,19 @@ def load_episode(folder: Path) -> Episode:
         return [folder / sub / f"{n}.{ext}" for n in names]
 
     rgb = masks = depth = bmode = labels = tumour = liver = tumours = None
+    mp4 = meta.get("frame_format", FrameFormat.PNG.value) == FrameFormat.MP4.value
+    W, H = meta["image_size"]
+    w, h = meta["us_size"]
     if Stream.RGB.value in streams:
-        rgb = _stack(files("rgb", "png"), lambda p: _png(p)[..., ::-1])
+        rgb = (_video(folder / "rgb.mp4", meta["frames"], H, W) if mp4
+               else _stack(files("rgb", "png"), lambda p: _png(p)[..., ::-1]))
     if Stream.MASKS.value in streams:
         masks = _stack(files("masks", "png"), _png)
     if Stream.DEPTH.value in streams:
         depth = _stack(files("depth", "npz"), lambda p: _npz(p)["depth"])
     if Stream.ULTRASOUND.value in streams:
-        bmode = _stack(files("bmode", "png"), _png)
+        bmode = (_video(folder / "bmode.mp4", meta["frames"], h, w)[..., 0] if mp4
+                 else _stack(files("bmode", "png"), _png))
     if Stream.LABELS.value in streams:
         z = [_npz(p) for p in files("labels", "npz")]
         labels = np.stack([x["us_labels"] for x in z])

@@ -63,6 +63,13 @@ class Stream(Enum):
     GEOMETRY = "geometry"  # deformed liver and tumour vertices in cam, .npz
 
 
+class FrameFormat(Enum):
+    """How the image streams RGB and B-mode are stored (masks and labels stay lossless)."""
+
+    PNG = "png"  # one lossless PNG per frame
+    MP4 = "mp4"  # one H.264 video per stream and episode (lossy, ~20x smaller)
+
+
 @dataclass(frozen=True, slots=True)
 class PatientSpec:
     """Attributes: seed: a `generate_patient` seed, or None for the shipped default."""
@@ -135,12 +142,14 @@ class LaparoscopeSpec:
 
 @dataclass(frozen=True, slots=True)
 class RecordSpec:
-    """Attributes: duration of an episode (s), laparoscope frame rate (Hz), the streams."""
+    """Attributes: duration of an episode (s), laparoscope frame rate (Hz), the streams,
+    and how the RGB and B-mode frames are stored."""
 
     duration: float = 10.0
     frame_rate: float = 25.0
     streams: frozenset[Stream] = frozenset(
         {Stream.RGB, Stream.MASKS, Stream.DEPTH, Stream.ULTRASOUND, Stream.LABELS})
+    frames: FrameFormat = FrameFormat.PNG
 
     @property
     def steps_per_frame(self) -> int:
@@ -151,6 +160,28 @@ class RecordSpec:
     def n_frames(self) -> int:
         """Frames per episode."""
         return max(1, round(self.duration * self.frame_rate))
+
+
+@dataclass(frozen=True, slots=True)
+class RandomiseSpec:
+    """Per-episode randomisation, drawn uniformly from each episode's own seed (None:
+    not randomised). The values drawn are recorded in the episode and the manifest.
+
+    Attributes:
+        force_target: (lo, hi) contact force of the sweep, N.
+        period: (lo, hi) duration of one loop of the sweep, s.
+        centre_jitter: half-width of a uniform shift of the loop centre in preop x and z, m.
+        laparoscope_jitter: half-width of a uniform offset of both laparoscope pivots, rad.
+        deformation_strength: (lo, hi) scale of the start-up deformation.
+        tumour_scale: (lo, hi) one growth factor for every tumour.
+    """
+
+    force_target: tuple[float, float] | None = None
+    period: tuple[float, float] | None = None
+    centre_jitter: float | None = None
+    laparoscope_jitter: float | None = None
+    deformation_strength: tuple[float, float] | None = None
+    tumour_scale: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -171,6 +202,7 @@ class Scenario:
     laparoscope: LaparoscopeSpec = field(default_factory=LaparoscopeSpec)
     record: RecordSpec = field(default_factory=RecordSpec)
     seed: int = 0
+    randomise: RandomiseSpec = field(default_factory=RandomiseSpec)
 
 
 # ----------------------------------------------------------------- validation
@@ -262,6 +294,13 @@ def _pair(v: Any, lo: float, hi: float, lo_open: bool = False) -> tuple[float, f
         return (_number(v[0], lo, hi, lo_open), _number(v[1], lo, hi, lo_open))
     except (TypeError, ValueError):
         raise ValueError(repr(v)) from None
+
+
+def _interval(v: Any, lo: float, hi: float, lo_open: bool) -> tuple[float, float]:
+    a, b = _pair(v, lo, hi, lo_open)
+    if a > b:
+        raise ValueError(repr(v))
+    return (a, b)
 
 
 def _patient_seed(v: Any) -> int | None:
@@ -382,14 +421,35 @@ def scenario_from_dict(data: Mapping[str, Any], name: str | None = None,
         streams=r.take("streams", RecordSpec().streams, _streams,
                        "a non-empty list of distinct streams from "
                        + ", ".join(repr(x.value) for x in Stream)),
+        frames=r.enum("frames", FrameFormat.PNG),
     )
     r.done()
+
+    rz = _Section(top.take("randomise", {}, _table, "a table"), f"{source}: [randomise]")
+
+    def interval(key: str, lo: float, hi: float, unit: str, lo_open: bool = False):
+        return rz.take(key, None, lambda v: _interval(v, lo, hi, lo_open),
+                       f"[lo, hi] with lo <= hi within [{lo:g}, {hi:g}] {unit}".rstrip())
+
+    randomise = RandomiseSpec(
+        force_target=interval("force_target", 0.0, 5.0, "N", lo_open=True),
+        period=interval("period", 0.0, 600.0, "s", lo_open=True),
+        centre_jitter=rz.take("centre_jitter", None, lambda v: _number(v, 0.0, 0.05, False),
+                              "a number in [0, 0.05] m"),
+        laparoscope_jitter=rz.take("laparoscope_jitter", None,
+                                   lambda v: _number(v, 0.0, 0.2, False),
+                                   "a number in [0, 0.2] rad"),
+        deformation_strength=interval("deformation_strength", 0.0, 5.0, ""),
+        tumour_scale=interval("tumour_scale", 0.0, 10.0, "", lo_open=True),
+    )
+    rz.done()
 
     sd = _Section(top.take("seed", {}, _table, "a table"), f"{source}: [seed]")
     seed = sd.take("root", 0, _integer, "an integer >= 0")
     sd.done()
     top.done()
-    return Scenario(sname, desc, patient, scene, probe, laparoscope, record, seed)
+    return Scenario(sname, desc, patient, scene, probe, laparoscope, record, seed,
+                    randomise)
 
 
 def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
@@ -416,8 +476,12 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
                         "orbit_amplitude": lp.orbit_amplitude,
                         "orbit_period": lp.orbit_period},
         "record": {"duration": rc.duration, "frame_rate": rc.frame_rate,
-                   "streams": sorted(s.value for s in rc.streams)},
+                   "streams": sorted(s.value for s in rc.streams), "frames": rc.frames.value},
         "seed": {"root": scenario.seed},
+        # Only the randomised keys (TOML has no null).
+        "randomise": {k: (list(v) if isinstance(v, tuple) else v)
+                      for k in RandomiseSpec.__slots__
+                      if (v := getattr(scenario.randomise, k)) is not None},
     }
 
 

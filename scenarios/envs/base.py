@@ -86,7 +86,12 @@ class LusEnv(gym.Env):
         self.options = opts
         self.render_mode = render_mode
         scene = SceneConfig(intrinsics=opts.intrinsics, deformation=opts.deformation)
-        self.twin = Twin(config=scene, seed=opts.twin_seed)
+        patient = None
+        if opts.patient_seed is not None:
+            from twin.anatomy.generator import generate_patient
+
+            patient = generate_patient(opts.patient_seed)
+        self.twin = Twin(patient=patient, config=scene, seed=opts.twin_seed)
         self.us_probe = UltrasoundProbe(self.twin, opts.us_geometry, seed=opts.us_seed)
         self.dt = opts.frame_skip * scene.timestep
         self.metadata = {**self.metadata, "render_fps": round(1.0 / self.dt)}
@@ -100,7 +105,11 @@ class LusEnv(gym.Env):
             raise ValueError(f"target_tumour {opts.target_tumour}: the patient has {n} tumours")
         self.breathing_accel = (self.default_breathing_accel if opts.breathing_accel is None
                                 else float(opts.breathing_accel))
-        self.action_space = spaces.Box(-1.0, 1.0, (6,), np.float32)
+        self._lap_lo, self._lap_hi = np.asarray(opts.laparoscope_limits, dtype=float).T
+        self._lap_rates = np.asarray(opts.laparoscope_max_rates, dtype=float)
+        self._lap = np.array(dataclasses.astuple(LaparoscopeCommand()), dtype=float)
+        n_act = 10 if opts.laparoscope_actions else 6
+        self.action_space = spaces.Box(-1.0, 1.0, (n_act,), np.float32)
         self.observation_space = self._observation_space()
         # The renderer's GL context is made on first use, in the process that steps the
         # env: AsyncVectorEnv builds a dummy env in the parent before it forks.
@@ -156,6 +165,17 @@ class LusEnv(gym.Env):
         a = 2.0 * (cmd.as_array() - self._lo) / (self._hi - self._lo) - 1.0
         return np.clip(a, -1.0, 1.0).astype(np.float32)
 
+    def normalise_laparoscope(self, cmd: LaparoscopeCommand) -> np.ndarray:
+        """(4,) float32 TARGET_POSE laparoscope action (the last four of ten) for `cmd`."""
+        q = np.array(dataclasses.astuple(cmd), dtype=float)
+        a = 2.0 * (q - self._lap_lo) / (self._lap_hi - self._lap_lo) - 1.0
+        return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+    @property
+    def laparoscope_target(self) -> LaparoscopeCommand:
+        """The laparoscope's current pose through its trocar."""
+        return LaparoscopeCommand(*(float(q) for q in self._lap))
+
     def aim_point_world(self) -> np.ndarray:
         """(3,) the liver-surface point above the target tumour, world, current state."""
         return self.twin.liver_surface_world()[self._aim_vertex]
@@ -204,10 +224,13 @@ class LusEnv(gym.Env):
         rng, o, twin = self.np_random, self.options, self.twin
         twin.reset()
         jp, ji, jr = o.laparoscope_jitter
-        twin.set_laparoscope(LaparoscopeCommand(
+        lap = LaparoscopeCommand(
             pivot_x=float(rng.uniform(-jp, jp)), pivot_y=float(rng.uniform(-jp, jp)),
             insertion=LaparoscopeCommand().insertion + float(rng.uniform(-ji, ji)),
-            roll=float(rng.uniform(-jr, jr))))
+            roll=float(rng.uniform(-jr, jr)))
+        self._lap = np.clip(np.array(dataclasses.astuple(lap), dtype=float), self._lap_lo,
+                            self._lap_hi)
+        twin.set_laparoscope(self.laparoscope_target)
         aim = self.aim_point_world()
         aim[:2] += rng.uniform(-o.start_aim_jitter, o.start_aim_jitter, 2)
         gap = float(rng.uniform(*o.start_gap))
@@ -233,15 +256,22 @@ class LusEnv(gym.Env):
         if self._last_obs is None:
             raise RuntimeError("call reset() before step()")
         a = np.clip(np.asarray(action, dtype=float), -1.0, 1.0)
-        if a.shape != (6,):
-            raise ValueError(f"action must be (6,), got {a.shape}")
-        if self.options.action_mode is ActionMode.RATE:
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"action must be {self.action_space.shape}, got {a.shape}")
+        rate = self.options.action_mode is ActionMode.RATE
+        a, a_lap = a[:6], a[6:]
+        if rate:
             target = self._target + a * self._rates * self.dt
         else:
             target = self._lo + 0.5 * (a + 1.0) * (self._hi - self._lo)
         self._target = np.clip(target, self._lo, self._hi)
         twin = self.twin
         twin.set_probe(ProbeCommand(*(float(q) for q in self._target)))
+        if a_lap.size:
+            lap = (self._lap + a_lap * self._lap_rates * self.dt if rate else
+                   self._lap_lo + 0.5 * (a_lap + 1.0) * (self._lap_hi - self._lap_lo))
+            self._lap = np.clip(lap, self._lap_lo, self._lap_hi)
+            twin.set_laparoscope(self.laparoscope_target)
         try:
             twin.set_external_acceleration(self._breathing(twin.time))
             twin.step(self.options.frame_skip)

@@ -73,6 +73,14 @@ class EnvOptions:
         deformation: start-up deformation preset of the scene.
         twin_seed: texture seed of the scene (fixed per env instance).
         us_seed: speckle seed of the ultrasound (fixed per env instance).
+        patient_seed: None for the shipped default patient, else the seed of a
+            generated one (`twin.anatomy.generator.generate_patient`).
+        laparoscope_actions: append four laparoscope actions (pivot x, pivot y,
+            insertion, roll through its trocar) to the probe's six: rates in RATE mode,
+            absolute targets within `laparoscope_limits` in TARGET_POSE mode.
+        laparoscope_max_rates: laparoscope rates at action 1: rad/s, rad/s, m/s, rad/s.
+        laparoscope_limits: (lo, hi) of the laparoscope's pivots (rad), insertion (m)
+            and roll (rad).
     """
 
     intrinsics: CameraIntrinsics = field(default_factory=_default_intrinsics)
@@ -102,6 +110,11 @@ class EnvOptions:
     deformation: DeformationPreset = DeformationPreset.NONE
     twin_seed: int = 0
     us_seed: int = 0
+    patient_seed: int | None = None
+    laparoscope_actions: bool = False
+    laparoscope_max_rates: tuple[float, float, float, float] = (0.1, 0.1, 0.02, 0.5)
+    laparoscope_limits: tuple[tuple[float, float], ...] = (
+        (-0.3, 0.3), (-0.3, 0.3), (0.06, 0.16), (-0.6, 0.6))
 
     def __post_init__(self) -> None:
         # Enum fields accept their string values (gymnasium.make kwargs, CLI, scenario files).
@@ -131,5 +144,14 @@ class EnvOptions:
             raise ValueError("breathing_accel must be >= 0 m/s^2")
         if not self.breathing_period > 0:
             raise ValueError("breathing_period must be > 0 s")
+        lim = np.asarray(self.laparoscope_limits, dtype=float)
+        if lim.shape != (4, 2) or not np.all(lim[:, 0] < lim[:, 1]):
+            raise ValueError("laparoscope_limits: four (lo, hi) pairs with lo < hi")
+        lrates = np.asarray(self.laparoscope_max_rates, dtype=float)
+        if lrates.shape != (4,) or not np.all(lrates > 0):
+            raise ValueError("laparoscope_max_rates: four positive rates")
+        if self.patient_seed is not None and not (isinstance(self.patient_seed, int)
+                                                  and self.patient_seed >= 0):
+            raise ValueError(f"patient_seed: None or an integer >= 0, got {self.patient_seed}")
         if not 0 < self.sweep_goal <= 1 or not self.sweep_radius > 0:
             raise ValueError("sweep_goal in (0, 1], sweep_radius > 0 m")

@@ -38,6 +38,32 @@ def test_shipped_scenarios_load_and_round_trip_through_dicts():
     assert load_scenario("sweep_shaft_visible").scene.show_shaft
 
 
+def test_shipped_library_covers_the_thesis_experiments():
+    scs = [load_scenario(n) for n in shipped_scenarios()]
+    assert len(scs) >= 7
+    assert {sc.scene.show_shaft for sc in scs} == {True, False}  # shaft visible, hidden
+    assert {sc.probe.lever_l2 for sc in scs} == set(LeverMode)  # l2 fixed, moved
+    assert {sc.laparoscope.motion for sc in scs} == set(LaparoscopeMotion)  # static, moving
+    assert any(sc.scene.tumour_scale != 1.0 for sc in scs)  # tumour evolution
+    assert any(sc.randomise.tumour_scale is not None for sc in scs)
+    assert len({sc.seed for sc in scs}) == len(scs)  # no two share their episodes' seeds
+    for sc in scs:
+        assert sc.description and sc.name == load_scenario(sc.name).name
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", shipped_scenarios())
+def test_every_shipped_scenario_records_a_frame(name, tmp_path):
+    sc = load_scenario(name)
+    sc = dataclasses.replace(sc, scene=dataclasses.replace(sc.scene, image_scale=0.125),
+                             record=dataclasses.replace(sc.record, duration=0.04))
+    record(sc, 1, tmp_path, progress=False, workers=1)
+    ep = load_episode(tmp_path / "episode_0000")
+    assert len(ep.gt) == 1 and np.isfinite(ep.gt[0]["T_cam_head"]).all()
+    if ep.mask_shaft is not None:
+        assert ep.mask_shaft.any() == sc.scene.show_shaft
+
+
 @pytest.mark.parametrize(("data", "needle"), [
     ({"scene": {"deformation": "insufflated"}}, ["[scene] deformation", "'pneumoperitoneum'",
                                                  "'none'"]),
@@ -87,7 +113,7 @@ def _tiny(streams=tuple(Stream)):
 def test_record_round_trip_and_resume(tmp_path):
     sc = _tiny()
     out = tmp_path / "ds"
-    manifest = record(sc, 1, out, progress=False)
+    manifest = record(sc, 1, out, progress=False, workers=1)
     m = json.loads(manifest.read_text())
     assert m["format_version"] == 1 and len(m["episodes"]) == 1
     ep = load_episode(out / "episode_0000")
@@ -123,7 +149,7 @@ def test_record_round_trip_and_resume(tmp_path):
     (partial / "rgb" / "junk.png").write_bytes(b"not a png")
     with pytest.raises(ValueError, match="no episode.json"):
         load_episode(partial)
-    record(sc, 2, out, progress=False)
+    record(sc, 2, out, progress=False, workers=1)
     assert (out / "episode_0000" / "gt.jsonl").stat().st_mtime_ns == stamp
     assert not (partial / "rgb" / "junk.png").exists()
     ep1 = load_episode(partial)
@@ -133,12 +159,12 @@ def test_record_round_trip_and_resume(tmp_path):
     assert not np.array_equal(ep1.rgb, ep.rgb)  # another texture seed
     assert len(json.loads(manifest.read_text())["episodes"]) == 2
     with pytest.raises(ValueError, match="another scenario"):
-        record(dataclasses.replace(sc, seed=99), 1, out, progress=False)
+        record(dataclasses.replace(sc, seed=99), 1, out, progress=False, workers=1)
 
 
 def test_record_writes_only_the_chosen_streams(tmp_path):
     sc = _tiny(streams=(Stream.ULTRASOUND,))
-    record(sc, 1, tmp_path, progress=False)
+    record(sc, 1, tmp_path, progress=False, workers=1)
     ep = load_episode(tmp_path / "episode_0000")
     assert ep.rgb is None and ep.depth is None and ep.mask_head is None
     assert ep.bmode.shape[0] == len(ep.gt) == sc.record.n_frames
