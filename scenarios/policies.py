@@ -3,12 +3,26 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import Enum
 
 import numpy as np
 
 from twin.mjcf import PROBE_RANGES
 from twin.sim import ProbeCommand, Twin, trocar_pivots_towards, trocar_tool_pose
 from twin.transforms import apply_T
+
+
+class SweepRoll(Enum):
+    """Where `ContactSweep` rolls the transducer (+x of the head).
+
+    SURFACE: into the liver, along minus the local surface normal of the path (the
+        imaging plane then contains that normal and the sweep direction across it, as
+        in a real LUS sweep and as MSPDR assumes).
+    DOWN: towards world -z (the patient's back), whatever the surface's slope.
+    """
+
+    SURFACE = "surface"
+    DOWN = "down"
 
 
 @dataclass(slots=True)
@@ -24,8 +38,10 @@ class ContactSweep:
     is an integral force controller on the measured probe-liver force (a force
     sensor on the probe), so the head stays coupled where the surface has moved
     or curves away. As in LUS scanning, the shaft rolls so that the transducer
-    (+x of the head) faces the patient's back and lever l1 bends the head up to lie
-    along the surface, rocking gently; lever l2 stays at rest.
+    (+x of the head) faces into the surface (`SweepRoll.SURFACE`: along minus the
+    local surface normal, smoothed over `normal_radius`, so the imaging plane contains
+    the normal) and lever l1 bends the head up to lie along the surface, rocking
+    gently; lever l2 stays at rest.
 
     Attributes:
         force_target: contact force to hold, N.
@@ -37,6 +53,10 @@ class ContactSweep:
         centre_xz: centre of the loop in preop (x, z), m; None: over the tumour nearest
             the right lobe's front.
         radii_xz: half-extents of the loop in preop x and z, m.
+        roll: SweepRoll, what the transducer faces.
+        normal_radius: radius of the preop surface patch whose area-weighted vertex
+            normals are averaged into the path's surface normal, m.
+        rock_amplitude: l1 rocking about the bend that lays the head flat (SURFACE), rad.
     """
 
     twin: Twin
@@ -48,7 +68,11 @@ class ContactSweep:
     track_gain: float = 2.0
     centre_xz: tuple[float, float] | None = None
     radii_xz: tuple[float, float] = (0.02, 0.012)
+    roll: SweepRoll = SweepRoll.SURFACE
+    normal_radius: float = 0.015
+    rock_amplitude: float = 0.05
     _path: np.ndarray = field(init=False)
+    _normals: np.ndarray = field(init=False)
     _offset: np.ndarray = field(init=False)
 
     def __post_init__(self) -> None:
@@ -65,21 +89,38 @@ class ContactSweep:
         s = np.linspace(0.0, 2 * np.pi, 64, endpoint=False)
         xz = centre + np.column_stack([self.radii_xz[0] * np.cos(s),
                                        self.radii_xz[1] * np.sin(s)])
-        v = self.twin.patient.liver.vertices
-        pts = []
+        liver = self.twin.patient.liver
+        v = liver.vertices
+        vn = liver.vertex_normals()
+        pts, normals = [], []
         for x, z in xz:
             near = np.hypot(v[:, 0] - x, v[:, 2] - z) < 0.01
             y = v[near, 1].max() if near.any() else v[:, 1].max()
             pts.append([x, y, z])
-        self._path = apply_T(self.twin.config.T_world_preop, np.array(pts))
+            # Anterior-facing vertices of the patch around the path point (the posterior
+            # face lies within the radius where the liver is thin).
+            patch = (np.linalg.norm(v - [x, y, z], axis=1) < self.normal_radius) & (vn[:, 1] > 0)
+            n = vn[patch].sum(axis=0) if patch.any() else np.array([0.0, 1.0, 0.0])
+            normals.append(n / np.linalg.norm(n))
+        T = self.twin.config.T_world_preop
+        self._path = apply_T(T, np.array(pts))
+        self._normals = np.array(normals) @ np.asarray(T)[:3, :3].T
         self._offset = np.zeros(3)
+
+    def _along_path(self, a: np.ndarray, t: float) -> np.ndarray:
+        u = (t / self.period % 1.0) * len(a)
+        i = int(u)
+        f = u - i
+        return (1 - f) * a[i] + f * a[(i + 1) % len(a)]
 
     def aim_point(self, t: float) -> np.ndarray:
         """(3,) world point the shaft aims at, at time `t`, interpolated along the path."""
-        u = (t / self.period % 1.0) * len(self._path)
-        i = int(u)
-        f = u - i
-        return (1 - f) * self._path[i] + f * self._path[(i + 1) % len(self._path)]
+        return self._along_path(self._path, t)
+
+    def surface_normal(self, t: float) -> np.ndarray:
+        """(3,) unit outward surface normal (world, preop surface) at the path point of `t`."""
+        n = self._along_path(self._normals, t)
+        return n / np.linalg.norm(n)
 
     def __call__(self, t: float, force: float, dt: float) -> ProbeCommand:
         """Next command from the time `t` (s), the measured contact force (N) and the
@@ -98,10 +139,21 @@ class ContactSweep:
         self._offset = np.clip(self._offset + self.track_gain * err * dt, -0.05, 0.05)
         trocar = self.twin.config.probe_trocar
         pivot_x, pivot_y = trocar_pivots_towards(trocar, target + self._offset)
-        # Roll the tool's +x towards world -z (x(roll) = cos(roll) X + sin(roll) Y).
+        # Roll the tool's +x towards -N (x(roll) = cos(roll) X + sin(roll) Y): the head's
+        # +x (the transducer) stays in the tool's x-z plane for any l1, so its y is then
+        # perpendicular to N.
+        N = self.surface_normal(t) if self.roll is SweepRoll.SURFACE else np.array([0, 0, 1.0])
         R = trocar_tool_pose(trocar, pivot_x, pivot_y, self.insertion, 0.0)[:3, :3]
-        roll = float(np.arctan2(-R[2, 1], -R[2, 0]))
+        roll = float(np.arctan2(-N @ R[:, 1], -N @ R[:, 0]))
         w = 2 * np.pi / self.period
+        rock = np.sin(1.7 * w * t)
+        if self.roll is SweepRoll.SURFACE:
+            # h = sin(l1) X + cos(l1) Z (head in tool frame) lies in the surface, h . N = 0,
+            # for l1 = asin(Z . N) once X is along -N: the shaft's elevation, bent back.
+            lo, hi = PROBE_RANGES["probe_lever_l1"]
+            l1 = float(np.clip(np.arcsin(np.clip(N @ R[:, 2], -1.0, 1.0)), lo, -0.15))
+            l1 += self.rock_amplitude * rock
+        else:
+            l1 = -0.5 + 0.1 * rock
         return ProbeCommand(pivot_x=pivot_x, pivot_y=pivot_y, insertion=self.insertion,
-                            roll=roll, lever_l1=-0.5 + 0.1 * np.sin(1.7 * w * t),
-                            lever_l2=0.0)
+                            roll=roll, lever_l1=l1, lever_l2=0.0)

@@ -1,6 +1,7 @@
-"""Full 6-DoF LUS probe tracking (thesis chapter 4): LUP*/LARLUS, MSPDR, quadruplet UKFs."""
+"""Full 6-DoF LUS probe tracking (thesis chapter 4): LUP*/LARLUS, MSPDR, UKFs and iSAM2."""
 
 from algorithms.tracking.frames import covariance_norm_mm_deg, rotation_from_axis_normal
+from algorithms.tracking.isam2 import GraphOptions, MspdrGraphFilter
 from algorithms.tracking.larlus import (
     LarlusOptions,
     SixDofEstimate,
@@ -15,13 +16,22 @@ from algorithms.tracking.mspdr import (
     fit_trajectory_plane,
 )
 from algorithms.tracking.shaft import ShaftLines, ShaftOptions, fit_shaft_lines
-from algorithms.tracking.tracker import Method, ProbeTracker, TrackedPose, TrackerOptions
+from algorithms.tracking.tracker import (
+    Method,
+    MspdrFilter,
+    ProbeTracker,
+    TrackedPose,
+    TrackerOptions,
+)
 from algorithms.tracking.ukf import QuadrupletFilter, UkfOptions
 
 __all__ = [
+    "GraphOptions",
     "LarlusOptions",
     "Method",
     "MotionSixthDof",
+    "MspdrFilter",
+    "MspdrGraphFilter",
     "MspdrOptions",
     "ProbeTracker",
     "QuadrupletFilter",

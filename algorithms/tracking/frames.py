@@ -15,6 +15,7 @@ from algorithms.metrics import rotation_vector
 __all__ = [
     "COV_MM_DEG",
     "axis_frame",
+    "cross3",
     "covariance_norm_mm_deg",
     "pose_matrix",
     "rotate_about",
@@ -30,6 +31,12 @@ FloatArray = NDArray[np.float64]
 COV_MM_DEG = np.array([1e3, 1e3, 1e3, 180.0 / math.pi, 180.0 / math.pi, 180.0 / math.pi])
 
 
+def cross3(a: FloatArray, b: FloatArray) -> FloatArray:
+    """a x b of two (3,) vectors (np.cross's generic axis handling costs ~10x more)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
+
+
 def unit(v: FloatArray) -> FloatArray:
     """v / |v| over the last axis."""
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
@@ -37,13 +44,15 @@ def unit(v: FloatArray) -> FloatArray:
 
 def axis_frame(tip: FloatArray, axis: FloatArray) -> tuple[FloatArray, FloatArray]:
     """(m, v) of thesis Sec. 2.4.1: m = unit(tip x h) (in-plane rotation axis), v = h x m."""
-    m = unit(np.cross(tip, axis))
-    return m, np.cross(axis, m)
+    m = unit(cross3(tip, axis))
+    return m, cross3(axis, m)
 
 
 def rotate_about(v: FloatArray, k: FloatArray, angle: float) -> FloatArray:
     """Rodrigues: (3,) or (N, 3) vectors v rotated by `angle` (rad) about the unit axis k."""
     c, s = math.cos(angle), math.sin(angle)
+    if v.ndim == 1:
+        return v * c + cross3(k, v) * s + (v @ k) * (1.0 - c) * k
     return v * c + np.cross(k, v) * s + np.outer(v @ k, k).reshape(v.shape) * (1.0 - c)
 
 
@@ -51,7 +60,7 @@ def signed_angle(a: FloatArray, b: FloatArray, k: FloatArray) -> float:
     """Angle (rad, in (-pi, pi]) rotating a onto b about k, after projecting both onto k^perp."""
     a_p = a - (a @ k) * k
     b_p = b - (b @ k) * k
-    return math.atan2(float(np.cross(a_p, b_p) @ k), float(a_p @ b_p))
+    return math.atan2(float(cross3(a_p, b_p) @ k), float(a_p @ b_p))
 
 
 def rotation_from_axis_normal(h: FloatArray, n: FloatArray) -> FloatArray:
@@ -66,7 +75,7 @@ def rotation_from_axis_normal(h: FloatArray, n: FloatArray) -> FloatArray:
     """
     z = unit(np.asarray(h, np.float64))
     y = unit(n - (n @ z) * z)
-    return np.column_stack([np.cross(y, z), y, z])
+    return np.column_stack([cross3(y, z), y, z])
 
 
 def pose_matrix(R: FloatArray, t: FloatArray) -> FloatArray:

@@ -14,15 +14,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from algorithms.lup.result import LupResult
+from algorithms.metrics import rotation_vector
 from algorithms.tracking.frames import (
     axis_frame,
+    cross3,
     rotate_about,
     rotation_from_axis_normal,
-    self_rotation_between,
-    signed_angle,
     unit,
 )
-from algorithms.tracking.shaft import ShaftLines, perturb_line, shaft_axis_from_lines
+from algorithms.tracking.shaft import ShaftLines
 
 __all__ = ["LarlusOptions", "SixDofEstimate", "TransducerSide", "larlus_pose",
            "plane_normal_from_shaft"]
@@ -53,12 +53,21 @@ class LarlusOptions:
             the sixth DoF is unobservable from the shaft.
         head_length: articulation-to-tip distance, m (locates the shaft axis at the
             articulation for the shaft's interpretation plane).
+        refine_with_shaft: refine LUP's tip and axis so that the articulation
+            A = tip - head_length h lies on the shaft's axis, i.e. at distance `radius` inside
+            both silhouette tangent planes (n+- . A = -radius), weighed against LUP's
+            covariance (`refine_pose_with_shaft`).
+        radius: shaft radius, m.
+        min_sd_plane: floor of the sd of n+- . A, m (model error: mesh, rendering).
     """
 
     side: TransducerSide = TransducerSide.CONVEX
     follow_previous: bool = True
     min_bend_deg: float = 5.0
     head_length: float = 0.030
+    refine_with_shaft: bool = True
+    radius: float = 0.005
+    min_sd_plane: float = 1e-4
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.min_bend_deg < 90.0 or not self.head_length > 0:
@@ -121,8 +130,8 @@ def plane_normal_from_shaft(h: FloatArray, s: FloatArray, side: TransducerSide,
         ((3,) unit normal, bend angle in rad). The normal is NaN for a straight head.
     """
     s = s if float(s @ h) >= 0 else -s
-    c = np.cross(h, s)
-    sn = float(np.linalg.norm(c))
+    c = cross3(h, s)
+    sn = math.sqrt(float(c @ c))
     bend = math.atan2(sn, float(h @ s))
     if sn < 1e-12:
         return np.full(3, np.nan), bend
@@ -132,6 +141,110 @@ def plane_normal_from_shaft(h: FloatArray, s: FloatArray, side: TransducerSide,
     elif side is TransducerSide.CONCAVE:
         n = -n
     return n, bend
+
+
+def _rotate(x: FloatArray, k: FloatArray, a: FloatArray) -> FloatArray:
+    """Rodrigues for (N, 3) vectors x about one unit axis k by (N,) angles a."""
+    c, sn = np.cos(a)[:, None], np.sin(a)[:, None]
+    return x * c + np.cross(k, x) * sn + np.outer(x @ k, k) * (1.0 - c)
+
+
+def _unit_rows(x: FloatArray) -> FloatArray:
+    return x / np.sqrt(np.einsum("ij,ij->i", x, x))[:, None]
+
+
+def _central_differences(h: FloatArray, m: FloatArray, v: FloatArray, tip: FloatArray,
+                         R: FloatArray, sign: float, s: FloatArray, n_s: FloatArray,
+                         shaft: ShaftLines, K: FloatArray,
+                         eps: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Central-difference Jacobians of the self-rotation vector (3, 6) and of the shaft's depth
+    tilt (6,) with respect to [w_m, w_v, phi_0, rho_0, phi_1, rho_1], all 12 sides at once."""
+    P = np.concatenate([np.diag(eps), -np.diag(eps)])  # (12, 6)
+    n = P.shape[0]
+    hp = _rotate(_rotate(np.tile(h, (n, 1)), m, P[:, 0]), v, P[:, 1])
+    normals = []
+    for i in range(2):
+        line, c = shaft.lines[i], shaft.centroids[i]
+        phi = math.atan2(line[1], line[0]) + P[:, 2 + 2 * i]
+        a, b = np.cos(phi), np.sin(phi)
+        lines = np.column_stack([a, b, -(a * c[0] + b * c[1]) - P[:, 3 + 2 * i]])
+        normals.append(_unit_rows(lines @ K))  # rows of K^T l: the interpretation normals
+    sp = _unit_rows(np.cross(normals[0], normals[1]))
+    sp *= np.where(np.einsum("ij,ij->i", sp, hp) >= 0, 1.0, -1.0)[:, None]
+    z = _unit_rows(hp)
+    y = sign * np.cross(hp, sp)
+    y = _unit_rows(y - np.einsum("ij,ij->i", y, z)[:, None] * z)
+    Rp = np.stack([np.cross(y, z), y, z], axis=-1)  # (12, 3, 3), columns x, y, z
+    w = rotation_vector(Rp @ R.T)
+    f = w @ np.column_stack([m, v, R[:, 2]])  # components along m, v, h of R
+    a_p = s - (s @ n_s) * n_s
+    b_p = sp - np.outer(sp @ n_s, n_s)
+    g = np.arctan2(np.cross(a_p, b_p) @ n_s, b_p @ a_p)
+    k = eps.size
+    J = ((f[:k] - f[k:]) / (2 * eps[:, None])).T
+    Jg = (g[:k] - g[k:]) / (2 * eps)
+    return J, Jg
+
+
+def refine_pose_with_shaft(tip: FloatArray, h: FloatArray, cov5: FloatArray,
+                           shaft: ShaftLines, K: FloatArray, radius: float, head_length: float,
+                           min_sd_plane: float = 1e-4,
+                           iterations: int = 2) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """LUP's 5-DoF pose refined by the shaft: the articulation lies on the shaft's axis.
+
+    The shaft's outward tangent planes n+- (through the optical centre) are at distance r from
+    its axis, which passes through the articulation A = tip - L h: n+- . A = -r. Gauss-Newton
+    on p = [d_tip (3), w_m, w_v] (LUP's parameters) minimises p^T C^-1 p + sum_i
+    (n_i . A(p) + r)^2 / sd_i^2, with sd_i from the line's (phi, rho) covariance at A's image.
+    LUP's weakest directions, the depth and the axis' tilt in depth, are the ones the two
+    planes observe.
+
+    Args:
+        tip: (3,) m, h: (3,) unit axis, cov5: (5, 5) LUP covariance, all cam frame.
+        shaft: ok ShaftLines. K: (3, 3). radius: r, m. head_length: L, m.
+        min_sd_plane: floor of sd_i, m. iterations: Gauss-Newton steps.
+
+    Returns:
+        (tip, h, cov5) refined; the input unchanged where the system is degenerate.
+    """
+    m, v = axis_frame(tip, h)
+    C = np.asarray(cov5, np.float64)
+    C = 0.5 * (C + C.T) + np.diag([1e-14] * 3 + [1e-12] * 2)
+    try:
+        Ci = np.linalg.inv(C)
+    except np.linalg.LinAlgError:
+        return tip, h, cov5
+    Nrm = np.stack([shaft.n_plus, shaft.n_minus])
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    A0 = tip - head_length * h
+    a_px = (K @ A0)[:2] / A0[2]
+    sd = np.zeros(2)
+    for i in range(2):
+        line = shaft.lines[i]
+        t_a = float((a_px - shaft.centroids[i]) @ np.array([-line[1], line[0]]))
+        var_px = shaft.line_params_cov[2 * i + 1, 2 * i + 1] + (
+            shaft.line_params_cov[2 * i, 2 * i] * t_a ** 2)
+        sd[i] = max(A0[2] * math.sqrt(var_px) / f, min_sd_plane)
+    W = np.diag(1.0 / sd ** 2)
+    p = np.zeros(5)
+    H = Ci
+    for _ in range(iterations):
+        hp = rotate_about(rotate_about(h, m, p[3]), v, p[4])
+        A = tip + p[:3] - head_length * hp
+        r = Nrm @ A + radius
+        J = np.zeros((2, 5))
+        J[:, :3] = Nrm
+        J[:, 3] = -head_length * (Nrm @ cross3(m, hp))
+        J[:, 4] = -head_length * (Nrm @ cross3(v, hp))
+        H = Ci + J.T @ W @ J
+        g = Ci @ p + J.T @ W @ r
+        try:
+            p = p - np.linalg.solve(H, g)
+        except np.linalg.LinAlgError:
+            return tip, h, cov5
+    hp = unit(rotate_about(rotate_about(h, m, p[3]), v, p[4]))
+    cov = np.linalg.inv(H)
+    return tip + p[:3], hp, 0.5 * (cov + cov.T)
 
 
 def larlus_pose(lup: LupResult, shaft: ShaftLines, K: FloatArray,
@@ -155,45 +268,32 @@ def larlus_pose(lup: LupResult, shaft: ShaftLines, K: FloatArray,
     if not shaft.ok:
         return SixDofEstimate(False, f"shaft: {shaft.reason}")
     K = np.asarray(K, np.float64)
-    h, tip = lup.axis, lup.tip
+    h, tip, cov5 = lup.axis, lup.tip, lup.cov
+    if o.refine_with_shaft:
+        tip, h, cov5 = refine_pose_with_shaft(tip, h, cov5, shaft, K, o.radius, o.head_length,
+                                              o.min_sd_plane)
     s = shaft.axis if float(shaft.axis @ h) >= 0 else -shaft.axis
     n, bend = plane_normal_from_shaft(h, s, o.side, prev_normal if o.follow_previous else None)
     if not bend >= math.radians(o.min_bend_deg):
         return SixDofEstimate(False, "shaft_straight", bend=bend)
     R = rotation_from_axis_normal(h, n)
-    sign = 1.0 if float(n @ np.cross(h, s)) > 0 else -1.0
+    sign = 1.0 if float(n @ cross3(h, s)) > 0 else -1.0
     m, v = axis_frame(tip, h)
     # The shaft axis passes through the articulation, so its interpretation plane is (A, s).
-    n_s = unit(np.cross(tip - o.head_length * h, s))
-
-    def rotation(p: FloatArray) -> tuple[FloatArray, FloatArray]:
-        hp = rotate_about(rotate_about(h, m, p[0]), v, p[1])
-        lines = np.stack([perturb_line(shaft.lines[i], shaft.centroids[i], p[2 + 2 * i],
-                                       p[3 + 2 * i]) for i in range(2)])
-        sp = shaft_axis_from_lines(lines, K)[2]
-        sp = sp if float(sp @ hp) >= 0 else -sp
-        return rotation_from_axis_normal(hp, sign * np.cross(hp, sp)), sp
+    n_s = unit(cross3(tip - o.head_length * h, s))
 
     eps = np.array([1e-6, 1e-6, 1e-6, 1e-3, 1e-6, 1e-3])
-    J = np.zeros((3, 6))
-    Jg = np.zeros(6)
-    for k in range(6):
-        d = np.zeros(6)
-        d[k] = eps[k]
-        (Rp, sp), (Rm, sm) = rotation(d), rotation(-d)
-        J[:, k] = (self_rotation_between(Rp, R, tip) - self_rotation_between(Rm, R, tip)) / (
-            2 * eps[k])
-        Jg[k] = (signed_angle(s, sp, n_s) - signed_angle(s, sm, n_s)) / (2 * eps[k])
+    J, Jg = _central_differences(h, m, v, tip, R, sign, s, n_s, shaft, K, eps)
     S = np.zeros((6, 6))
-    S[:2, :2] = lup.cov[3:5, 3:5]
+    S[:2, :2] = cov5[3:5, 3:5]
     S[2:, 2:] = shaft.line_params_cov
     cov = np.zeros((6, 6))
-    cov[:3, :3] = lup.cov[:3, :3]
+    cov[:3, :3] = cov5[:3, :3]
     cov[3:, 3:] = J @ S @ J.T
-    cov[:3, 3:] = lup.cov[:3, 3:5] @ J[:, :2].T
+    cov[:3, 3:] = cov5[:3, 3:5] @ J[:, :2].T
     cov[3:, :3] = cov[:3, 3:].T
     # w_m and w_v are LUP's own: keep its values rather than their linearisation.
-    cov[3:5, 3:5] = lup.cov[3:5, 3:5]
+    cov[3:5, 3:5] = cov5[3:5, 3:5]
     gvar = float(Jg[2:] @ shaft.line_params_cov @ Jg[2:])
     return SixDofEstimate(True, "", R=R, tip=tip.copy(), cov=cov, aux_axis=s,
                           aux_plane_normal=n_s, aux_tilt_var=gvar, bend=bend)

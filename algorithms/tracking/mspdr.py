@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from algorithms.lup.ransac import RansacOptions, ransac
 from algorithms.tracking.frames import (
     axis_frame,
+    cross3,
     rotate_about,
     rotation_from_axis_normal,
     self_rotation_between,
@@ -171,7 +172,7 @@ def fit_trajectory_plane(points: FloatArray, rng: np.random.Generator,
 
 def normal_from_plane(h: FloatArray, g: FloatArray) -> FloatArray:
     """Imaging-plane normal n = unit(g x h): transducer (+x) facing away from the camera side."""
-    return unit(np.cross(g, h))
+    return unit(cross3(g, h))
 
 
 class MotionSixthDof:

@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 from algorithms.lup.contour import extract_contour, undistort_pixels
 from algorithms.lup.lines import LineEstimator, interpretation_normal, line_extent
 from algorithms.lup.ransac import RansacOptions, ransac
+from algorithms.tracking.frames import cross3
 
 __all__ = ["ShaftLines", "ShaftOptions", "fit_shaft_lines", "shaft_axis_from_lines"]
 
@@ -44,8 +45,8 @@ class ShaftOptions:
     min_line_separation_px: float = 3.0
     min_mask_area_px: float = 150.0
     noise_floor_px: float = 0.3
-    contour_step: int = 2
-    max_contour_points: int = 800
+    contour_step: int = 3
+    max_contour_points: int = 600
     occluder_margin_px: float = 3.0
 
     def __post_init__(self) -> None:
@@ -105,8 +106,8 @@ def shaft_axis_from_lines(lines: FloatArray, K: FloatArray) -> tuple[FloatArray,
         lines: (2, 3) image lines of the undistorted image. K: (3, 3) intrinsics.
     """
     n0, n1 = interpretation_normal(lines[0], K), interpretation_normal(lines[1], K)
-    s = np.cross(n0, n1)
-    return n0, n1, s / np.linalg.norm(s)
+    s = cross3(n0, n1)
+    return n0, n1, s / math.sqrt(float(s @ s))
 
 
 def perturb_line(line: FloatArray, centroid: FloatArray, dphi: float, drho: float) -> FloatArray:
@@ -153,10 +154,18 @@ def fit_shaft_lines(mask_shaft: NDArray | None, K: FloatArray, dist: FloatArray 
         occ = np.asarray(occluder).astype(np.uint8)
         if occ.shape == np.asarray(mask_shaft).shape and occ.any():
             r = int(math.ceil(o.occluder_margin_px))
-            near = cv2.dilate(occ, np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
-            ij = np.clip(np.rint(c.points).astype(np.intp), 0, [occ.shape[1] - 1,
-                                                                  occ.shape[0] - 1])
-            free &= ~near[ij[:, 1], ij[:, 0]]
+            # Dilate only the occluder's bounding box (padded by r): ~10x cheaper than the
+            # whole frame for a head of a few thousand pixels.
+            x, y, w, h = cv2.boundingRect(occ)
+            x0, y0 = max(x - r, 0), max(y - r, 0)
+            x1, y1 = min(x + w + r, occ.shape[1]), min(y + h + r, occ.shape[0])
+            near = cv2.dilate(occ[y0:y1, x0:x1], np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+            ij = np.rint(c.points).astype(np.intp) - [x0, y0]
+            inside = ((ij[:, 0] >= 0) & (ij[:, 0] < x1 - x0) & (ij[:, 1] >= 0)
+                      & (ij[:, 1] < y1 - y0))
+            hit = np.zeros(len(ij), bool)
+            hit[inside] = near[ij[inside, 1], ij[inside, 0]]
+            free &= ~hit
     ropts = RansacOptions(threshold=o.line_threshold_px, max_iterations=500)
     lines, sets = [], []
     for _ in range(2):

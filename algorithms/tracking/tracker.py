@@ -9,18 +9,21 @@ import math
 from dataclasses import dataclass, field
 from enum import Enum
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
 from algorithms.lup import LupOptions, LupResult, estimate_pose
 from algorithms.spherocylinder import project_points
 from algorithms.tracking.frames import covariance_norm_mm_deg, pose_matrix
+from algorithms.tracking.isam2 import GraphOptions, MspdrGraphFilter
 from algorithms.tracking.larlus import LarlusOptions, larlus_pose
 from algorithms.tracking.mspdr import MotionSixthDof, MspdrOptions
 from algorithms.tracking.shaft import ShaftOptions, fit_shaft_lines
 from algorithms.tracking.ukf import QuadrupletFilter, UkfOptions
 
-__all__ = ["Method", "ProbeTracker", "TrackedPose", "TrackerOptions"]
+__all__ = ["Method", "MspdrFilter", "ProbeTracker", "TrackedPose", "TrackerOptions",
+           "mask_centroid"]
 
 FloatArray = NDArray[np.float64]
 
@@ -36,6 +39,13 @@ class Method(Enum):
     MSPDR = "mspdr"    # sixth DoF from the trajectory plane, filtered
 
 
+class MspdrFilter(Enum):
+    """How MSPDR poses are filtered (thesis 4.3.2)."""
+
+    UKF = "ukf"      # the quadruplet UKFs, as LARLUS
+    ISAM2 = "isam2"  # the factor graph of Eq. 4.1-4.7 over W poses, by iSAM2 (gtsam)
+
+
 @dataclass(frozen=True, slots=True)
 class TrackerOptions:
     """Settings of the tracker.
@@ -43,7 +53,9 @@ class TrackerOptions:
     Attributes:
         radius: probe radius, m. lup: LupOptions. shaft: ShaftOptions. larlus: LarlusOptions
         (its head_length is the articulation-to-tip distance). mspdr: MspdrOptions.
-        ukf: UkfOptions. filter: run the quadruplet UKFs.
+        ukf: UkfOptions. filter: filter the 6-DoF poses (False: raw per-frame estimates).
+        mspdr_filter: MspdrFilter (or its value, 'ukf' | 'isam2') for MSPDR frames.
+        graph: GraphOptions of the iSAM2 factor graph.
         use_mspdr: fall back to MSPDR when the shaft is not usable.
         tau: overlay gate, spectral norm of the pose covariance in mm^2 / deg^2.
     """
@@ -57,8 +69,11 @@ class TrackerOptions:
     filter: bool = True
     use_mspdr: bool = True
     tau: float = 9.0
+    mspdr_filter: MspdrFilter = MspdrFilter.UKF
+    graph: GraphOptions = field(default_factory=GraphOptions)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "mspdr_filter", MspdrFilter(self.mspdr_filter))
         if not (self.radius > 0 and self.tau > 0):
             raise ValueError("radius and tau must be positive")
 
@@ -96,11 +111,26 @@ class TrackedPose:
             raise ValueError("num_dof must be 0, 5 or 6")
 
 
-def _centroid(mask: NDArray | None) -> FloatArray | None:
+def mask_centroid(mask: NDArray | None, step: int = 4) -> FloatArray | None:
+    """(u, v) centroid (px) of a mask's nonzero pixels, from every `step`-th row and column.
+
+    It is only a hint (which end of the head is the back), so a subsampled mask does: ~50x
+    cheaper than averaging np.nonzero's indices of a 960x540 mask. Masks that vanish when
+    subsampled are taken in full. None for an empty or missing mask.
+    """
     if mask is None:
         return None
-    ys, xs = np.nonzero(np.asarray(mask))
-    return None if xs.size == 0 else np.array([xs.mean(), ys.mean()])
+    m = np.asarray(mask)
+    for k in (step, 1):
+        sub = m[::k, ::k]
+        sub = sub.view(np.uint8) if sub.dtype == np.bool_ else (sub != 0).view(np.uint8)
+        mo = cv2.moments(np.ascontiguousarray(sub), binaryImage=True)
+        if mo["m00"] > 0:
+            return k * np.array([mo["m10"] / mo["m00"], mo["m01"] / mo["m00"]])
+    return None
+
+
+_centroid = mask_centroid
 
 
 class ProbeTracker:
@@ -119,6 +149,7 @@ class ProbeTracker:
         self.rng = rng if rng is not None else np.random.default_rng(0)
         self.filter = QuadrupletFilter(self.options.ukf)
         self.motion = MotionSixthDof(self.options.mspdr, self.rng)
+        self.graph = MspdrGraphFilter(self.options.graph)
         self._last6: tuple[float, FloatArray] | None = None
         self._last_tip: tuple[float, FloatArray, FloatArray] | None = None
 
@@ -126,6 +157,7 @@ class ProbeTracker:
         """Forget filters and the MSPDR window (e.g. after the laparoscope moved)."""
         self.filter.reset()
         self.motion.reset()
+        self.graph.reset()
         self._last6 = None
         self._last_tip = None
 
@@ -198,7 +230,14 @@ class ProbeTracker:
                 # The camera-side rule disagrees with the previous plane by more than 90 deg:
                 # it decides, and the self-rotation filter restarts rather than slew through pi.
                 self.filter.theta.initialised = False
-        if o.filter:
+        if o.filter and method is Method.MSPDR and o.mspdr_filter is MspdrFilter.ISAM2:
+            assert self.motion.plane is not None
+            est = self.graph.update(est, self.motion.plane, timestamp)
+            # The UKFs did not see this frame: they restart when LARLUS takes over again.
+            self.filter.reset()
+        elif o.filter:
+            if method is Method.LARLUS:
+                self.graph.reset()
             est = self.filter.update(est, timestamp)
         T = pose_matrix(est.R, est.tip)
         self._last6 = (timestamp, est.R.copy())

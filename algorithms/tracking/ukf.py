@@ -12,12 +12,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 from numpy.typing import NDArray
 
 from algorithms.tracking.frames import (
     axis_frame,
+    cross3,
     rotate_about,
     rotation_from_axis_normal,
     signed_angle,
@@ -59,6 +59,23 @@ class UkfOptions:
             raise ValueError("measurement sd floors must be non-negative")
 
 
+def _q_cv(dt: float, q: float) -> FloatArray:
+    """filterpy's Q_discrete_white_noise(2, dt, q), without its generic-dimension overhead."""
+    return q * np.array([[0.25 * dt ** 4, 0.5 * dt ** 3], [0.5 * dt ** 3, dt ** 2]])
+
+
+def _chol_upper_2x2(P: FloatArray) -> FloatArray:
+    """Upper Cholesky factor U (U^T U = P) of a 2x2 SPD matrix, as filterpy's sigma points
+    take it (scipy.linalg.cholesky's default), without scipy's checks (~20x slower at 2x2)."""
+    a = math.sqrt(P[0, 0])
+    b = P[0, 1] / a
+    return np.array([[a, b], [0.0, math.sqrt(max(P[1, 1] - b * b, 0.0))]])
+
+
+def _inv_1x1(S: FloatArray) -> FloatArray:
+    return np.array([[1.0 / S[0, 0]]])
+
+
 def _fx(x: FloatArray, dt: float) -> FloatArray:
     return np.array([x[0] + dt * x[1], x[1]])
 
@@ -74,8 +91,10 @@ class ScalarCvUkf:
         """Args: q: white-acceleration spectral density (units^2/s^3); options: UkfOptions."""
         self.q = q
         pts = MerweScaledSigmaPoints(2, alpha=options.alpha, beta=options.beta,
+                                     sqrt_method=_chol_upper_2x2,
                                      kappa=options.kappa)
         self._ukf = UnscentedKalmanFilter(dim_x=2, dim_z=1, dt=1.0, hx=_hx, fx=_fx, points=pts)
+        self._ukf.inv = _inv_1x1
         self.initialised = False
 
     @property
@@ -98,7 +117,7 @@ class ScalarCvUkf:
             self.reset(z, r)
             return z, r
         dt = max(dt, 1e-4)
-        self._ukf.Q = Q_discrete_white_noise(2, dt=dt, var=self.q)
+        self._ukf.Q = _q_cv(dt, self.q)
         self._ukf.predict(dt=dt)
         self._ukf.update(np.array([z]), R=np.array([[r]]))
         return self.value, self.variance
@@ -106,7 +125,7 @@ class ScalarCvUkf:
     def predict(self, dt: float) -> None:
         """Propagate without a measurement (a frame that gave no pose)."""
         if self.initialised:
-            self._ukf.Q = Q_discrete_white_noise(2, dt=max(dt, 1e-4), var=self.q)
+            self._ukf.Q = _q_cv(max(dt, 1e-4), self.q)
             self._ukf.predict(dt=max(dt, 1e-4))
 
 
@@ -207,7 +226,7 @@ class QuadrupletFilter:
                 z_g = self.gamma.value + signed_angle(self._s, s, n_s)
                 g_f, _ = self.gamma.step(z_g, r_g, dt)
             s_f = rotate_about(s, n_s, g_f - z_g)
-            c = np.cross(h_f, s_f)
+            c = cross3(h_f, s_f)
             n_img = c * (1.0 if float(c @ R[:, 1]) >= 0 else -1.0)
             self._s = s_f
         else:
@@ -226,7 +245,7 @@ class QuadrupletFilter:
         R_f = R1 @ np.array([[math.cos(t_f - z_t), -math.sin(t_f - z_t), 0.0],
                              [math.sin(t_f - z_t), math.cos(t_f - z_t), 0.0], [0.0, 0.0, 1.0]])
 
-        w = np.cross(t_hat, m)
+        w = cross3(t_hat, m)
         B = np.zeros((6, 6))
         B[:3, :3] = np.stack([w, t_hat, m])
         B[3:, 3:] = np.eye(3)

@@ -10,6 +10,7 @@ from contextlib import contextmanager
 
 import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 
 def rate(fn: Callable[[], object], n: int) -> float:
@@ -23,7 +24,10 @@ def rate(fn: Callable[[], object], n: int) -> float:
 
 @contextmanager
 def one_core() -> Iterator[bool]:
-    """Pin the process to one core and OpenCV to one thread; restore both afterwards.
+    """Pin the process to one core, OpenCV and BLAS to one thread; restore them afterwards.
+
+    Pinned to one core, a BLAS thread pool still spins one thread per core it saw at import,
+    and on a busy machine a 5x5 Cholesky then costs tens of ms instead of microseconds.
 
     Yields:
         Whether the process could be pinned (no affinity control on some systems).
@@ -34,7 +38,8 @@ def one_core() -> Iterator[bool]:
         if old_aff:
             os.sched_setaffinity(0, {min(old_aff)})
         cv2.setNumThreads(1)
-        yield bool(old_aff)
+        with threadpool_limits(limits=1, user_api="blas"):
+            yield bool(old_aff)
     finally:
         cv2.setNumThreads(old_threads)
         if old_aff:

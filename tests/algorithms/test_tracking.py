@@ -6,18 +6,19 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from algorithms.lup import estimate_pose
 from algorithms.metrics import pose_errors
-from algorithms.spherocylinder import tangent_plane_normals
+from algorithms.spherocylinder import silhouette_mask, tangent_plane_normals
 from algorithms.tracking import (
     LarlusOptions,
     Method,
     MspdrOptions,
     ProbeTracker,
     QuadrupletFilter,
+    ShaftLines,
     SixDofEstimate,
     TrackerOptions,
     TransducerSide,
@@ -28,6 +29,7 @@ from algorithms.tracking import (
     plane_normal_from_shaft,
 )
 from algorithms.tracking.frames import rotate_about
+from algorithms.tracking.larlus import refine_pose_with_shaft
 from algorithms.tracking.mspdr import MotionSixthDof
 from algorithms.tracking.shaft import shaft_axis_from_lines
 from algorithms.tracking.synthetic import (
@@ -61,7 +63,7 @@ def test_exact_shaft_lines_give_the_gt_plane_normal(seed: int, l1: float, convex
     s_gt = shaft_axis_cam(T, lever)
     A = T[:3, 3] - 0.03 * T[:3, 2]
     normals = tangent_plane_normals(A, s_gt, 0.005)
-    assert normals is not None
+    assume(normals is not None)  # none: optical centre within r of the axis line
     # Exact image lines l ~ K^-T n of the shaft's tangent planes.
     lines = np.stack([np.linalg.inv(K).T @ n for n in normals])
     lines /= np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
@@ -77,6 +79,41 @@ def test_exact_shaft_lines_give_the_gt_plane_normal(seed: int, l1: float, convex
     np.testing.assert_allclose(plane_normal_from_shaft(T[:3, 2], -s, other, T[:3, 1])[0],
                                T[:3, 1], atol=1e-8)
 
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_shaft_refinement_corrects_lups_depth_and_tilt(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    T = _random_head(rng)
+    tip, h = T[:3, 3], T[:3, 2]
+    s_gt = shaft_axis_cam(T, -rng.uniform(0.3, 0.9))
+    normals = tangent_plane_normals(tip - 0.03 * h, s_gt, 0.005)
+    assume(normals is not None)  # none: optical centre within r of the axis line
+    lines = np.stack([np.linalg.inv(K).T @ n for n in normals])
+    lines /= np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
+    A_px = (K @ (tip - 0.03 * h))[:2] / (tip - 0.03 * h)[2]
+    shaft = ShaftLines(True, "", lines=lines, n_plus=normals[0], n_minus=normals[1],
+                       axis=shaft_axis_from_lines(lines, K)[2],
+                       line_params_cov=np.diag([1e-8, 1e-4, 1e-8, 1e-4]),
+                       centroids=np.stack([A_px, A_px]))
+    # LUP's weak directions: depth along the ray and the tilt of h in depth (about m).
+    m = np.cross(tip, h) / np.linalg.norm(np.cross(tip, h))
+    ray = tip / np.linalg.norm(tip)
+    cov5 = np.diag([1e-10] * 3 + [math.radians(3.0) ** 2, math.radians(0.2) ** 2])
+    cov5[:3, :3] += 3e-3 ** 2 * np.outer(ray, ray)
+    tip_n = tip + 2e-3 * ray
+    h_n = rotate_about(h, m, math.radians(2.0))
+    tip_r, h_r, cov_r = refine_pose_with_shaft(tip_n, h_n, cov5, shaft, K, 0.005, 0.03)
+    # The planes fix A across the shaft well and along the ray weakly (through the shaft's
+    # apparent width, 2r/Z): depth and tilt are both pulled most of the way to GT.
+    assert np.linalg.norm(tip_r - tip) < 0.4 * np.linalg.norm(tip_n - tip)
+    assert math.degrees(math.acos(min(1.0, h_r @ h))) < 0.7 * 2.0
+    assert np.all(np.linalg.eigvalsh(cov_r) > 0) and cov_r[3, 3] < cov5[3, 3]
+    # The exact pose is a fixed point.
+    tip_f, h_f, _ = refine_pose_with_shaft(tip, h, cov5, shaft, K, 0.005, 0.03)
+    np.testing.assert_allclose(tip_f, tip, atol=1e-9)
+    np.testing.assert_allclose(h_f, h, atol=1e-9)
 
 def test_larlus_from_exact_masks_recovers_the_self_rotation() -> None:
     rng = np.random.default_rng(7)
@@ -208,7 +245,8 @@ def test_tracker_uses_mspdr_when_the_shaft_is_hidden() -> None:
     tr = ProbeTracker(K, None, TrackerOptions(mspdr=MspdrOptions(window=40, min_poses=40)))
     methods, errs, reasons = [], [], []
     for Ti, t in zip(T, ts, strict=True):
-        head, _ = probe_masks(Ti, -0.5, K, None, SIZE)
+        # The shaft is hidden: only the head mask (~3x cheaper than probe_masks).
+        head = silhouette_mask(Ti[:3, 3], Ti[:3, 2], 0.005, 0.030, K, None, SIZE)
         r = tr.update(head, None, float(t))
         methods.append(r.method)
         reasons.append(r.reason)
