@@ -1,5 +1,6 @@
 """Full 6-DoF LUS probe tracking (thesis chapter 4): LUP*/LARLUS, MSPDR, UKFs and iSAM2."""
 
+from algorithms.tracking.ends import EndPrior, depth_tilt
 from algorithms.tracking.frames import covariance_norm_mm_deg, rotation_from_axis_normal
 from algorithms.tracking.isam2 import GraphOptions, MspdrGraphFilter
 from algorithms.tracking.larlus import (
@@ -26,6 +27,7 @@ from algorithms.tracking.tracker import (
 from algorithms.tracking.ukf import QuadrupletFilter, UkfOptions
 
 __all__ = [
+    "EndPrior",
     "GraphOptions",
     "LarlusOptions",
     "Method",
@@ -44,6 +46,7 @@ __all__ = [
     "TransducerSide",
     "UkfOptions",
     "covariance_norm_mm_deg",
+    "depth_tilt",
     "fit_shaft_lines",
     "fit_trajectory_plane",
     "larlus_pose",

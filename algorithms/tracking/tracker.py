@@ -1,6 +1,8 @@
 # Per-frame 6-DoF tracking (thesis Algorithms 3 and 4): LUP 5-DoF -> sixth DoF from the shaft
 # (LUP*) when it is visible, else from the trajectory plane (MSPDR) -> quadruplet UKFs -> gate the
 # overlay on norm(Sigma) < tau (Sigma in mm^2 / deg^2, see frames.covariance_norm_mm_deg).
+# Without a shaft the head's two ends look alike (ends.py): the previous frame's articulation
+# says which is the tip, and a depth prior does where no previous frame does.
 """`ProbeTracker`: one `update(mask_head, mask_shaft, timestamp)` call per laparoscope frame."""
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from numpy.typing import NDArray
 
 from algorithms.lup import LupOptions, LupResult, estimate_pose
 from algorithms.spherocylinder import project_points
+from algorithms.tracking.ends import EndPrior, depth_tilt, tilt_is_decisive
 from algorithms.tracking.frames import covariance_norm_mm_deg, pose_matrix
 from algorithms.tracking.isam2 import GraphOptions, MspdrGraphFilter
 from algorithms.tracking.larlus import LarlusOptions, larlus_pose
@@ -22,8 +25,8 @@ from algorithms.tracking.mspdr import MotionSixthDof, MspdrOptions
 from algorithms.tracking.shaft import ShaftOptions, fit_shaft_lines
 from algorithms.tracking.ukf import QuadrupletFilter, UkfOptions
 
-__all__ = ["Method", "MspdrFilter", "ProbeTracker", "TrackedPose", "TrackerOptions",
-           "mask_centroid"]
+__all__ = ["EndPrior", "Method", "MspdrFilter", "ProbeTracker", "TrackedPose",
+           "TrackerOptions", "mask_centroid"]
 
 FloatArray = NDArray[np.float64]
 
@@ -58,6 +61,11 @@ class TrackerOptions:
         graph: GraphOptions of the iSAM2 factor graph.
         use_mspdr: fall back to MSPDR when the shaft is not usable.
         tau: overlay gate, spectral norm of the pose covariance in mm^2 / deg^2.
+        end_prior: EndPrior (or its value) that picks the tip end when neither a shaft mask
+            nor a recent frame does (the head alone is symmetric, see ends.py).
+        end_min_tilt_deg, end_tilt_sds: the prior settles the end only when the axis' depth
+            tilt clears both this angle and this many sds of LUP's in-plane rotation; until
+            then the previous frames carry the end and a decisive later frame may flip it.
     """
 
     radius: float = 0.005
@@ -71,11 +79,17 @@ class TrackerOptions:
     tau: float = 9.0
     mspdr_filter: MspdrFilter = MspdrFilter.UKF
     graph: GraphOptions = field(default_factory=GraphOptions)
+    end_prior: EndPrior = EndPrior.AWAY_FROM_CAMERA
+    end_min_tilt_deg: float = 10.0
+    end_tilt_sds: float = 3.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mspdr_filter", MspdrFilter(self.mspdr_filter))
+        object.__setattr__(self, "end_prior", EndPrior(self.end_prior))
         if not (self.radius > 0 and self.tau > 0):
             raise ValueError("radius and tau must be positive")
+        if not (0 <= self.end_min_tilt_deg < 90 and self.end_tilt_sds >= 0):
+            raise ValueError("end_min_tilt_deg must be in [0, 90) and end_tilt_sds >= 0")
 
 
 @dataclass(frozen=True, slots=True)
@@ -152,6 +166,9 @@ class ProbeTracker:
         self.graph = MspdrGraphFilter(self.options.graph)
         self._last6: tuple[float, FloatArray] | None = None
         self._last_tip: tuple[float, FloatArray, FloatArray] | None = None
+        # Whether the tip end of the current track is settled (by the shaft or a decisive
+        # depth prior); an unsettled end may still be flipped once by the prior.
+        self._end_settled = False
 
     def reset(self) -> None:
         """Forget filters and the MSPDR window (e.g. after the laparoscope moved)."""
@@ -160,6 +177,38 @@ class ProbeTracker:
         self.graph.reset()
         self._last6 = None
         self._last_tip = None
+        self._end_settled = False
+
+    def _lup(self, mask_head: NDArray, hint: FloatArray | None) -> LupResult:
+        o = self.options
+        return estimate_pose(mask_head, self.K, self.dist, o.radius, self.rng, o.lup,
+                             back_hint_px=hint)
+
+    def _end_from_prior(self, mask_head: NDArray, lup: LupResult, first: bool) -> LupResult:
+        """Apply the depth prior to a shaft-less LUP result of a track whose end is unsettled.
+
+        On the first frame of a track the prior's sign decides; later, only a decisive tilt
+        overrules the end carried by the previous frames (so the axis does not jump by pi
+        while the tilt is near zero). A flip re-runs LUP with the back hint on the current tip,
+        which fits the other cap; the frames before it used the other end, so the MSPDR window
+        and the filters restart.
+        """
+        o = self.options
+        tilt = depth_tilt(lup.tip, lup.axis, o.larlus.head_length)
+        decisive = tilt_is_decisive(tilt, lup.cov, o.end_min_tilt_deg, o.end_tilt_sds)
+        if tilt >= 0 or not (first or decisive):
+            self._end_settled = decisive and tilt >= 0
+            return lup
+        flipped = self._lup(mask_head, project_points(lup.tip[None], self.K, self.dist)[0])
+        if not flipped.ok or depth_tilt(flipped.tip, flipped.axis, o.larlus.head_length) <= 0:
+            return lup  # the other cap cannot be fitted (e.g. out of view): keep, unsettled
+        if not first:
+            self.filter.reset()
+            self.motion.reset()
+            self.graph.reset()
+            self._last6 = None
+        self._end_settled = decisive
+        return flipped
 
     def _prev_normal(self, timestamp: float) -> FloatArray | None:
         if self._last6 is None or timestamp - self._last6[0] > self.options.ukf.max_gap_s:
@@ -196,14 +245,20 @@ class ProbeTracker:
             TrackedPose; never raises for a bad frame (the reason says what failed).
         """
         o = self.options
-        hint = _centroid(mask_shaft)
-        if hint is None and self._last_tip is not None and (
-                timestamp - self._last_tip[0] <= o.ukf.max_gap_s):
+        hint = shaft_hint = _centroid(mask_shaft)
+        recent = self._last_tip is not None and timestamp - self._last_tip[0] <= o.ukf.max_gap_s
+        if not recent:
+            self._end_settled = False
+        if hint is None and recent:
             # No shaft to say which end is the tip: the previous frame's articulation does.
+            assert self._last_tip is not None
             _, tip0, h0 = self._last_tip
             hint = project_points((tip0 - o.larlus.head_length * h0)[None], self.K, self.dist)[0]
-        lup = estimate_pose(mask_head, self.K, self.dist, o.radius, self.rng, o.lup,
-                            back_hint_px=hint)
+        lup = self._lup(mask_head, hint)
+        if lup.ok and shaft_hint is not None:
+            self._end_settled = True
+        elif lup.ok and not self._end_settled and o.end_prior is EndPrior.AWAY_FROM_CAMERA:
+            lup = self._end_from_prior(mask_head, lup, first=not recent)
         if not lup.ok:
             self.filter.predict(timestamp)
             return TrackedPose(None, np.full((6, 6), np.nan), 0, Method.NONE, False, math.inf,
