@@ -25,6 +25,7 @@ BENCHES = {
     "us": ("scenarios.bench.us", "bench_us"),
     "env": ("scenarios.bench.env", "bench_env"),
     "tracking": ("scenarios.bench.tracking", "bench_tracking"),
+    "seg": ("scenarios.bench.seg", "bench_seg"),
     "registration": ("scenarios.bench.registration", "bench_registration"),
 }
 STUDIES = {
@@ -38,6 +39,7 @@ COMMANDS: dict[str, str] = {
     "record": "scenarios.record",
     "regress": "scenarios.regress",
     "soak": "scenarios.soak",
+    "train-seg": "scenarios.seg.train",
 }
 
 

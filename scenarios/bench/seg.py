@@ -1,0 +1,173 @@
+"""`lustwin bench seg`: probe segmentation quality and speed on held-out twin frames.
+
+Held-out frames: 960x540 renders with the domain randomisation of `scenarios.seg.generate`
+of patients the shipped model never saw (the shipped default patient and procedural seeds
+1001-1002; training used seeds 1-8) from a root seed (7,001) no training set used. Reported:
+head and shaft IoU over the set (and the per-frame head IoU), a confusion summary (rows:
+true class, columns: predicted, fractions of the true class's pixels), segmentation and
+end-to-end (image -> masks -> LUP pose) frames per second on one pinned core and with two
+threads unpinned, and the LUP pose errors (algorithms.metrics, thesis Sec. 2.4.1) on
+predicted masks beside those on the exact GT masks.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from algorithms.lup import estimate_pose
+from algorithms.metrics import pose_errors
+from algorithms.segmentation import CLASSES, Segmenter
+from scenarios.bench import machine_info, one_core
+
+HELD_OUT_PATIENTS = (-1, 1001, 1002)
+HELD_OUT_SEED = 7001
+RADIUS = 0.005
+
+
+def held_out_frames(n_per_patient: int, patients: tuple[int, ...] = HELD_OUT_PATIENTS,
+                    scale: float = 0.5, seed: int = HELD_OUT_SEED,
+                    min_head_px: int = 150) -> list[dict]:
+    """Rendered frames (see `scenarios.seg.generate.sample_frame`) of held-out patients."""
+    from scenarios.seg.generate import Appearance, patient_for, sample_frame
+    from twin.camera import CameraIntrinsics
+    from twin.config import SceneConfig
+    from twin.render import LaparoscopeRenderer
+    from twin.sim import Twin
+
+    out = []
+    for i, p in enumerate(patients):
+        tex, fr = np.random.SeedSequence(seed, spawn_key=(i,)).generate_state(2, np.uint32)
+        twin = Twin(patient_for(p), SceneConfig(intrinsics=CameraIntrinsics.laparoscope(scale)),
+                    seed=int(tex))
+        rng = np.random.default_rng(int(fr))
+        look = Appearance(twin)
+        with LaparoscopeRenderer(twin) as rend:
+            for _ in range(n_per_patient):
+                f = sample_frame(look, rend, rng, min_head_px)
+                f["patient_seed"] = p
+                out.append(f)
+    return out
+
+
+def _best_rate(fn: Callable[[int], object], n: int, repeats: int) -> float:
+    fn(0)
+    best = np.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for i in range(n):
+            fn(i)
+        best = min(best, time.perf_counter() - t0)
+    return n / best
+
+
+def _shaft_hint(mask_shaft: np.ndarray) -> np.ndarray | None:
+    ys, xs = np.nonzero(mask_shaft)
+    return np.array([xs.mean(), ys.mean()]) if len(xs) >= 20 else None
+
+
+def evaluate(seg: Segmenter, frames: list[dict]) -> dict:
+    """IoU, confusion and LUP errors of `seg` on rendered frames (no timing)."""
+    conf = np.zeros((3, 3), np.int64)
+    per_frame_head = []
+    tips_gt, axes_gt, gt_res, pred_res = [], [], [], []
+    for f in frames:
+        m = seg.segment(f["rgb"])
+        gt = f["mask_head"].astype(np.int64) + 2 * (f["mask_shaft"] & ~f["mask_head"])
+        conf += np.bincount(3 * gt.ravel() + m.labels.ravel(), minlength=9).reshape(3, 3)
+        union = np.count_nonzero(m.head | f["mask_head"])
+        per_frame_head.append(np.count_nonzero(m.head & f["mask_head"]) / max(union, 1))
+        T = f["T_cam_head"]
+        tips_gt.append(T[:3, 3])
+        axes_gt.append(T[:3, 2])
+        g = np.random.default_rng(0)
+        gt_res.append(estimate_pose(f["mask_head"], f["K"], f["dist"], RADIUS, rng=g,
+                                    back_hint_px=_shaft_hint(f["mask_shaft"])))
+        g = np.random.default_rng(0)
+        pred_res.append(estimate_pose(m.head, f["K"], f["dist"], RADIUS, rng=g,
+                                      back_hint_px=_shaft_hint(m.shaft)))
+    iou = {c: float(conf[k, k] / max(conf[k].sum() + conf[:, k].sum() - conf[k, k], 1))
+           for k, c in enumerate(CLASSES)}
+    rows = conf / np.maximum(conf.sum(1, keepdims=True), 1)
+    tips_gt, axes_gt = np.array(tips_gt), np.array(axes_gt)
+    both = np.array([a.ok and b.ok for a, b in zip(gt_res, pred_res, strict=True)])
+
+    def errs(res: list) -> dict:
+        tip = np.array([r.tip for r in res])[both]
+        axis = np.array([r.axis for r in res])[both]
+        return pose_errors(tip, axis, tips_gt[both], axes_gt[both]).summary_mm_deg()
+
+    e_gt, e_pred = errs(gt_res), errs(pred_res)
+    ratio = {k: round(e_pred[k]["mae"] / e_gt[k]["mae"], 2)
+             if e_gt[k]["mae"] > 0 and np.isfinite(e_pred[k]["mae"]) else None
+             for k in e_gt if k != "self_rot_deg"}
+    def rounded(e: dict) -> dict:
+        return {k: {s: round(v, 3) if np.isfinite(v) else None for s, v in d.items()}
+                for k, d in e.items()}
+
+    r4, g4 = rounded(e_pred), rounded(e_gt)
+    return {
+        "frames": len(frames),
+        "head_iou": round(iou["head"], 4), "shaft_iou": round(iou["shaft"], 4),
+        "background_iou": round(iou["background"], 4),
+        "head_iou_per_frame_mean": round(float(np.mean(per_frame_head)), 4),
+        "head_iou_per_frame_p10": round(float(np.percentile(per_frame_head, 10)), 4),
+        "confusion_rows_true_cols_pred": {c: [round(float(v), 4) for v in rows[k]]
+                                          for k, c in enumerate(CLASSES)},
+        "lup_ok_gt_masks": int(sum(r.ok for r in gt_res)),
+        "lup_ok_predicted_masks": int(sum(r.ok for r in pred_res)),
+        "lup_compared": int(both.sum()),
+        "lup_errors_gt_masks": g4, "lup_errors_predicted_masks": r4,
+        "lup_mae_ratio_predicted_over_gt": ratio,
+    }
+
+
+def bench_seg(quick: bool = False, model: str | None = None) -> dict:
+    """Quality and speed of the shipped (or a given) segmentation model.
+
+    Args:
+        quick: 12 frames of the default patient and fewer repeats (a smoke run).
+        model: an .onnx path; the shipped model if None.
+
+    Returns:
+        A flat JSON-able dict (see the module docstring).
+    """
+    n, patients, repeats = (12, (-1,), 2) if quick else (60, HELD_OUT_PATIENTS, 5)
+    t0 = time.perf_counter()
+    frames = held_out_frames(n, patients)
+    render_s = time.perf_counter() - t0
+    seg1 = Segmenter(model, threads=1)
+    out: dict = {"model": str(seg1.path), "held_out_patients": list(patients),
+                 "held_out_seed": HELD_OUT_SEED, "image_wh": list(frames[0]["rgb"].shape[1::-1]),
+                 "network_input_wh": [seg1.description.width, seg1.description.height]}
+    out.update(evaluate(seg1, frames))
+    k = min(len(frames), 20)
+
+    def seg_only(s: Segmenter) -> Callable[[int], object]:
+        return lambda i: s.segment(frames[i % k]["rgb"])
+
+    def end_to_end(s: Segmenter) -> Callable[[int], object]:
+        def fn(i: int) -> object:
+            f = frames[i % k]
+            m = s.segment(f["rgb"])
+            return estimate_pose(m.head, f["K"], f["dist"], RADIUS,
+                                 back_hint_px=_shaft_hint(m.shaft))
+        return fn
+
+    with one_core() as pinned:
+        out["seg_fps_one_core"] = round(_best_rate(seg_only(seg1), k, repeats), 1)
+        out["end_to_end_fps_one_core"] = round(_best_rate(end_to_end(seg1), k, repeats), 1)
+    seg2 = Segmenter(model, threads=2)
+    out["seg_fps_two_threads"] = round(_best_rate(seg_only(seg2), k, repeats), 1)
+    out["end_to_end_fps_two_threads"] = round(_best_rate(end_to_end(seg2), k, repeats), 1)
+    out["render_held_out_s"] = round(render_s, 1)
+    # Other processes share the CPU: the rates above are only comparable at a similar load.
+    out["load_average_1min"] = round(os.getloadavg()[0], 2)
+    out.update(machine_info(pinned))
+    import onnxruntime
+
+    out["onnxruntime"] = onnxruntime.__version__
+    return out
