@@ -148,15 +148,14 @@ def test_circular_field_of_view_truncation_is_not_silhouette():
 @settings(max_examples=6, deadline=None)
 @given(pose=visible_poses(), seed=st.integers(0, 2**16))
 def test_soft_masks_with_subpixel_edges(pose, seed):
-    # An area-coverage mask (4x4 samples per pixel) lets SUBPIXEL find the 0.5 crossing.
-    # Sampling pixel (u, v) at (u + du, v + dv) is sampling camera K - (du, dv) at (u, v).
+    # An area-coverage mask (4x4 samples per pixel) lets SUBPIXEL find the 0.5 crossing. The
+    # 4x4 samples of pixel (u, v) are the pixels (4u + i, 4v + j) of a 4x finer image, whose
+    # centres lie at u + (i + 0.5) / 4 - 0.5: the camera 4 K shifted by 1.5 px.
     tip, axis = pose
-    soft = np.zeros((H, W))
-    for du in (np.arange(4) + 0.5) / 4 - 0.5:
-        for dv in (np.arange(4) + 0.5) / 4 - 0.5:
-            Ks = K_HALF.copy()
-            Ks[:2, 2] -= (du, dv)
-            soft += silhouette_mask(tip, axis, RADIUS, LENGTH, Ks, None, (W, H)) / 16.0
+    K4 = K_HALF * [[4.0], [4.0], [1.0]]
+    K4[:2, 2] += 1.5
+    fine = silhouette_mask(tip, axis, RADIUS, LENGTH, K4, None, (4 * W, 4 * H))
+    soft = fine.reshape(H, 4, W, 4).mean(axis=(1, 3))
     hint = project_points((tip - 1.2 * LENGTH * axis)[None], K_HALF)[0]
     res = estimate_pose(soft, K_HALF, None, RADIUS, rng=np.random.default_rng(seed),
                         options=LupOptions(contour_mode=ContourMode.SUBPIXEL), back_hint_px=hint)
