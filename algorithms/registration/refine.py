@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import NDArray
-from scipy.optimize import differential_evolution, minimize_scalar
+from scipy.optimize import differential_evolution, minimize, minimize_scalar
 
 from algorithms.registration import terms
 from algorithms.registration.base import (
@@ -53,11 +53,22 @@ class UltrasoundObservation:
     Attributes:
         profile_px: (P, 2) tumour contour (u, v) px; empty when no tumour is seen.
         scale: (2,) (s_x, s_y) m/px. T_head_us0: (4, 4) us -> head at e = 0.
+        image_size: (n_u, n_v) px of the US image, or None (field of view unbounded). With
+            it, C7 and C8 compare only the part of the tumour inside the image: the profile
+            without its points on the image border, the section clipped to the field of view.
     """
 
     profile_px: FloatArray
     scale: FloatArray
     T_head_us0: FloatArray
+    image_size: tuple[int, int] | None = None
+
+    @property
+    def fov(self) -> FloatArray | None:
+        """(2,) (width, depth) of the image's field of view, m (pixel centres end to end)."""
+        if self.image_size is None:
+            return None
+        return (np.asarray(self.image_size, dtype=np.float64) - 1.0) * np.asarray(self.scale)
 
 
 @dataclass(frozen=True)
@@ -73,6 +84,17 @@ class RefineOptions:
         xi_bounds: half-widths of the DE box about the current xi: angles (rad), position (m).
         theta_bound: half-width about the current theta, rad. e_bounds: (lo, hi) m.
         mismatch_mm: C7 above it after refinement flags the tumour profile as unmatched.
+        lup_tilts_deg, lup_tilt_step_deg, lup_c3_tol_px: the LUP branch choice (line 2.5,
+            see `_lup_branch`): head tilts searched (+-, step), and how close to the best C3 a
+            branch's C3 must be to compete on contact; lup_tilts_deg = 0 keeps the LUP pose.
+        max_c3_px: a LUP pose whose C3 (mean px) is above it does not fit the probe
+            contour: the probe terms are not used, the base result is returned with the
+            flag 'probe_unreliable'.
+        contact_gap: the probe-liver distance at contact, m (the twin's 0.5 mm contact margin):
+            the branch choice aims at it and C5's gap counts only beyond it.
+        de_prior_sigma: (axis angles rad, tip m, theta rad, e m): the DE adds
+            sum((x - x_init) / sigma)^2 to C7 + lambda3 C3 (a Gaussian prior about the pose
+            of lines 2-4; None: the thesis objective).
         gn_free: what the Gauss-Newton steps (lines 3, 9) move: "all" (rigid placement and
             deformation, as the thesis) or "deform" (the base method's placement is kept).
     """
@@ -93,6 +115,13 @@ class RefineOptions:
     e_bounds: tuple[float, float] = (-0.005, 0.005)
     mismatch_mm: float = 1.5
     gn_free: str = "all"
+    lup_tilts_deg: float = 24.0
+    lup_tilt_step_deg: float = 2.0
+    lup_c3_tol_px: float = 0.05
+    contact_gap: float = 0.0005
+    max_c3_px: float = 2.0
+    de_prior_sigma: tuple[float, float, float, float] | None = (np.radians(1.0), 0.0005,
+                                                                np.radians(2.5), 0.001)
     base: BaseOptions = field(default_factory=BaseOptions)
 
 
@@ -104,7 +133,8 @@ class RefineResult:
         ok: a registration was made (False: the base method failed; see reason).
         reason: '' or why not. flags: conditions met, e.g. 'no_us_tumour',
             'tumour_mismatch' (the preop tumour does not match the US profile: thesis 5.4.4,
-            AR should not be shown), 'not_converged'.
+            AR should not be shown), 'not_converged', 'probe_unreliable' (the probe pose
+            does not fit the probe contour: the base result is returned).
         pose: D. xi: (5,). theta: rad. e: m.
         tumour_cam: (M, 3) the deformed tumour (for full-tumour AR).
         rounds: per refinement round, the thesis cost of each term (C1-C8).
@@ -146,7 +176,9 @@ class _Problem:
         self.samples = probe_samples(probe.radius, probe.head_length, 520)
         self.trans = transducer_samples(probe.radius, probe.us_start, probe.transducer_length, 32)
         prof = terms.profile_metric(us.profile_px, us.scale)
-        self.profile = terms.resample_closed(prof, 1e-3) if len(prof) >= 3 else np.zeros((0, 2))
+        self.fov = us.fov
+        self.profile = (terms.profile_in_fov(terms.resample_closed(prof, 1e-3), self.fov)
+                        if len(prof) >= 3 else np.zeros((0, 2)))
         self.has_tumour = len(self.profile) >= 3
         self.faces = model.preop.liver_faces
         self.tfaces = model.preop.tumour_faces
@@ -159,7 +191,7 @@ class _Problem:
 
     def c7_mm(self, tumour: FloatArray, xi: FloatArray, theta: float, e: float) -> float:
         T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
-        sl = terms.slice_tumour(tumour, self.tfaces, T)
+        sl = terms.slice_tumour(tumour, self.tfaces, T, fov=self.fov)
         return 1e3 * terms.c7_profile_shape(self.profile, sl)
 
     def costs(self, pose: Pose, xi: FloatArray, theta: float, e: float) -> dict[str, float]:
@@ -175,7 +207,7 @@ class _Problem:
         if self.has_tumour:
             tum = m.tumour(pose)
             T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
-            sl = terms.slice_tumour(tum, self.tfaces, T)
+            sl = terms.slice_tumour(tum, self.tfaces, T, fov=self.fov)
             out["C7"] = 1e3 * terms.c7_profile_shape(self.profile, sl)
             out["C8"] = 1e3 * terms.c8_profile_position(self.profile, sl)
         return out
@@ -194,9 +226,10 @@ class _Problem:
             inside = q.signed < 0
             r4 = np.where(inside, -q.signed, 0.0)
             # C5 in its least-squares form: the gap between the probe and the liver (the
-            # nearest sample's outside distance), zero in contact (see docs/registration.md).
+            # nearest sample's outside distance) beyond the contact margin, zero in contact
+            # (see docs/registration.md).
             k = int(np.argmin(q.signed))
-            gap = max(float(q.signed[k]), 0.0)
+            gap = max(float(q.signed[k]) - o.contact_gap, 0.0)
             r5 = np.array([gap])
             out = [Block("C4", o.lambda4 / n * 1e6, r4, None), Block("C5", o.lambda5 * 1e6, r5,
                                                                      None)]
@@ -210,7 +243,8 @@ class _Problem:
                                m.chain(J5, pre.liver_vertices, m.W3_surface, pose))
             if with_tumour and self.has_tumour:
                 T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
-                r8, J8 = terms.c8_residuals(self.profile, m.tumour(pose), self.tfaces, T)
+                r8, J8 = terms.c8_residuals(self.profile, m.tumour(pose), self.tfaces, T,
+                                             fov=self.fov)
                 Jp = m.chain(J8, pre.tumour_vertices, m.W3_tumour, pose) if jac else None
                 out.append(Block("C8", o.lambda8 * 1e6, r8, Jp))
             return out
@@ -261,7 +295,18 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
     fn2, _ = c2_blocks(model, ann, K, o.lambda2, o.base.px_scale)
     w1 = o.base.c1_weight
     with single_threaded_blas():
-        # Line 3: probe-liver contact (D; xi stays the LUP pose, which C3 pins in the image).
+        # Line 2.5 (not in the thesis): C3 pins xi only up to LUP's two-fold ambiguity (a tilt
+        # of the head about m = tip x h with a depth change images the same contour); the
+        # pose where the probe touches the liver model (at the contact margin) is kept.
+        if not prob.c3_mean_px(xi) <= o.max_c3_px:
+            theta = _best_theta(prob, pose, xi)
+            return RefineResult(True, "", [*flags, "probe_unreliable"], pose, xi, theta, 0.0,
+                                model.tumour(pose), [prob.costs(pose, xi, theta, 0.0)],
+                                base.pose, np.asarray(xi0, dtype=np.float64).copy(),
+                                time.perf_counter() - t0, hist)
+        if o.lup_tilts_deg > 0:
+            xi = _lup_branch(prob, pose, xi, o)
+        # Line 3: probe-liver contact (D; xi stays as C3 and line 2.5 pinned it).
         theta = _best_theta(prob, pose, xi)
         fn = prob.combined(fn2, prob.contact_blocks(xi, theta, 0.0, with_tumour=False))
         pose, hist = levenberg_marquardt(model, pose, fn, w1=w1, free=o.gn_free,
@@ -293,6 +338,55 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
                         time.perf_counter() - t0, hist)
 
 
+def _contact_mm(prob: _Problem, pose: Pose, xi: FloatArray, theta: float) -> float:
+    """Signed distance of the probe sample nearest the liver model, mm (< 0: inside)."""
+    P = terms.probe_points_cam(xi, theta, prob.samples)
+    return 1e3 * float(query_surface(P, prob.model.surface(pose), prob.faces).signed.min())
+
+
+def _lup_branch(prob: _Problem, pose: Pose, xi: FloatArray, o: RefineOptions) -> FloatArray:
+    """Line 2.5: the LUP pose on the branch of C3's ambiguity where the probe touches the liver.
+
+    The head axis h is tilted about m = unit(tip x h) by phi on a grid (+-o.lup_tilts_deg);
+    for each phi the tip minimising C3 is found (Nelder-Mead, warm-started from the
+    neighbouring phi). Among the poses whose C3 is within o.lup_c3_tol_px of the best, the
+    one whose probe is nearest to touching the liver model at o.contact_gap (`_contact_mm`,
+    theta from C6) is returned; the LUP pose itself is a candidate.
+    """
+    x0 = np.asarray(xi, dtype=np.float64)
+    h = head_pose(x0, 0.0)[:3, 2]
+    tip0 = x0[2:].copy()
+    m = np.cross(tip0, h)
+    if np.linalg.norm(m) < 1e-9 or len(prob.contour) == 0:
+        return x0
+    m /= np.linalg.norm(m)
+
+    def c3(tip: FloatArray, axis: FloatArray) -> float:
+        v = prob.c3_mean_px(xi_from_axis(tip, axis))
+        return v if np.isfinite(v) else 1e6
+
+    step = np.radians(o.lup_tilt_step_deg)
+    simplex = np.vstack([np.zeros(3), 0.5 * np.eye(3)])  # tip offsets, mm
+    n = int(round(o.lup_tilts_deg / o.lup_tilt_step_deg))
+    cand: dict[int, tuple[float, FloatArray]] = {0: (prob.c3_mean_px(x0), x0)}
+    for sign in (1, -1):
+        tip = tip0.copy()
+        for k in range(1, n + 1):
+            phi = sign * k * step
+            axis = np.cos(phi) * h + np.sin(phi) * np.cross(m, h)
+            r = minimize(lambda d, a=axis, t=tip: c3(t + 1e-3 * d, a), np.zeros(3),
+                         method="Nelder-Mead",
+                         options={"xatol": 0.02, "fatol": 1e-3, "initial_simplex": simplex})
+            tip = tip + 1e-3 * r.x
+            cand[sign * k] = (float(r.fun), xi_from_axis(tip, axis))
+    ks = sorted(cand)
+    c = np.array([cand[k][0] for k in ks])
+    near = [k for k, ck in zip(ks, c, strict=True) if ck <= c.min() + o.lup_c3_tol_px]
+    score = [abs(_contact_mm(prob, pose, cand[k][1], _best_theta(prob, pose, cand[k][1]))
+                 - 1e3 * o.contact_gap) for k in near]
+    return cand[near[int(np.argmin(score))]][1].copy()
+
+
 def _best_theta(prob: _Problem, pose: Pose, xi: FloatArray) -> float:
     """Line 4: theta = argmin C6 (1 deg grid over the circle, then a bounded refinement)."""
     V = prob.model.surface(pose)
@@ -318,13 +412,19 @@ def _de_step(prob: _Problem, pose: Pose, xi: FloatArray, theta: float, e: float,
     lo = np.concatenate([xi - [da, da, dt, dt, dt], [theta - o.theta_bound, o.e_bounds[0]]])
     hi = np.concatenate([xi + [da, da, dt, dt, dt], [theta + o.theta_bound, o.e_bounds[1]]])
 
+    x0 = np.concatenate([xi, [theta, e]])
+    if o.de_prior_sigma is None:
+        w = np.zeros(7)
+    else:
+        sa, st, sth, se = o.de_prior_sigma
+        w = 1.0 / np.array([sa, sa, st, st, st, sth, se]) ** 2
+
     def f(x: FloatArray) -> float:
         c3 = prob.c3_mean_px(x[:5])
         if not np.isfinite(c3):
             return 1e9
-        return prob.c7_mm(tum, x[:5], x[5], x[6]) + o.lambda3 * c3
+        return prob.c7_mm(tum, x[:5], x[5], x[6]) + o.lambda3 * c3 + float(w @ (x - x0) ** 2)
 
-    x0 = np.concatenate([xi, [theta, e]])
     res = differential_evolution(f, list(zip(lo, hi, strict=True)), x0=x0, maxiter=o.de_maxiter,
                                  popsize=o.de_popsize, seed=seed, polish=False, tol=1e-6)
     best = res.x if res.fun <= f(x0) else x0

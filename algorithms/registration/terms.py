@@ -319,15 +319,48 @@ class TumourSlice:
     miss: float
 
 
+def in_fov(xy: FloatArray, fov: FloatArray | None, margin: float = 0.0) -> np.ndarray:
+    """(N,) bool: US-plane points (N, 2) inside the image field of view [0, w] x [0, d]
+    shrunk by `margin` (all True without a field of view)."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    if fov is None:
+        return np.ones(len(xy), dtype=bool)
+    w, d = np.asarray(fov, dtype=np.float64)
+    return ((xy[:, 0] >= margin) & (xy[:, 0] <= w - margin) & (xy[:, 1] >= margin)
+            & (xy[:, 1] <= d - margin))
+
+
+def profile_in_fov(profile_m: FloatArray, fov: FloatArray | None, margin: float = 3e-4
+                   ) -> FloatArray:
+    """The US profile points (P, 2) off the image border: where the tumour leaves the image
+    its mask outline runs along the border, which is the image's edge, not the tumour's."""
+    p = np.asarray(profile_m, dtype=np.float64).reshape(-1, 2)
+    return p[in_fov(p, fov, margin)]
+
+
 def slice_tumour(tumour_cam: FloatArray, faces: IntArray, T_cam_us_: FloatArray,
-                 spacing: float = 1e-3) -> TumourSlice:
-    """U(D, xi, theta, e): the tumour section by the US plane (z_us = 0), sampled at 1 mm."""
+                 spacing: float = 1e-3, fov: FloatArray | None = None) -> TumourSlice:
+    """U(D, xi, theta, e): the tumour section by the US plane (z_us = 0), sampled at 1 mm.
+
+    With `fov` = (width, depth) m, only the section segments inside the image's field of
+    view are kept (the part of the tumour the image can show); a section wholly outside it
+    counts as a miss at its distance from the field of view.
+    """
     T = np.asarray(T_cam_us_, dtype=np.float64)
     local = (np.asarray(tumour_cam) - T[:3, 3]) @ T[:3, :3]  # cam -> us
     sec = section(local, faces, np.zeros(3), np.array([0.0, 0.0, 1.0]))
     if sec.empty:
         return TumourSlice(np.zeros((0, 2)), np.full(2, np.nan), float(np.abs(local[:, 2]).min()))
     ends = sec.ends[..., :2]
+    if fov is not None:
+        keep = in_fov(ends[:, 0], fov) & in_fov(ends[:, 1], fov)
+        if not keep.any():
+            w, d = np.asarray(fov, dtype=np.float64)
+            q = ends.reshape(-1, 2)
+            out = np.hypot(np.maximum(np.maximum(-q[:, 0], q[:, 0] - w), 0.0),
+                           np.maximum(np.maximum(-q[:, 1], q[:, 1] - d), 0.0))
+            return TumourSlice(np.zeros((0, 2)), np.full(2, np.nan), float(out.min()))
+        ends = ends[keep]
     pts, _ = resample_segments(ends, spacing)
     L = np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1)
     c = (L[:, None] * ends.mean(axis=1)).sum(0) / max(L.sum(), 1e-30)
@@ -360,20 +393,26 @@ def c8_profile_position(profile_m: FloatArray, sl: TumourSlice, miss_penalty: fl
 
 
 def c8_residuals(profile_m: FloatArray, tumour_cam: FloatArray, faces: IntArray,
-                 T_cam_us_: FloatArray) -> tuple[FloatArray, sp.csr_matrix]:
+                 T_cam_us_: FloatArray, fov: FloatArray | None = None
+                 ) -> tuple[FloatArray, sp.csr_matrix]:
     """Least-squares C8: r = E (S p_bar) - u_bar (3,), cam frame, with d r / d(tumour vertices).
 
     u_bar is the length-weighted centroid of the section polyline; each section end is the
     crossing x = a + t (b - a), t = d_a / (d_a - d_b), of a mesh edge (a, b) whose signed plane
     distances are d_a, d_b, and moves with both vertices (exact derivative). When the plane
     misses the tumour, u_bar is the tumour's vertex centroid instead, so that a solver is
-    drawn back to the plane rather than rewarded for leaving it.
+    drawn back to the plane rather than rewarded for leaving it. With `fov` (width, depth,
+    m) only the section segments inside the image's field of view count (as `slice_tumour`).
     """
     X = np.asarray(tumour_cam, dtype=np.float64)
     T = np.asarray(T_cam_us_, dtype=np.float64)
     n, o = T[:3, 2], T[:3, 3]
     sec = section(X, faces, o, n)
     p_bar = T[:3, :3] @ np.array([*np.asarray(profile_m).mean(0), 0.0]) + o
+    if not sec.empty and fov is not None:
+        xy = (sec.ends - o) @ T[:3, :2]  # (S, 2, 2) us-plane coordinates
+        keep = in_fov(xy[:, 0], fov) & in_fov(xy[:, 1], fov)
+        sec = type(sec)(sec.edges[keep], sec.t[keep], sec.ends[keep])
     if sec.empty:
         M = len(X)
         rows = np.tile(np.arange(3), (M, 1))

@@ -19,11 +19,10 @@ from algorithms.registration.model import DeformableModel, PreopModel
 from algorithms.registration.refine import (
     ProbeModel,
     RefineOptions,
-    UltrasoundObservation,
     register,
     xi_from_lup,
 )
-from scenarios.studies.registration import CASES, make_case
+from scenarios.studies.registration import CASES, make_case, us_observation
 
 
 def bench_registration(quick: bool = False) -> dict:
@@ -42,7 +41,7 @@ def bench_registration(quick: bool = False) -> dict:
     model = DeformableModel(pre)
     t_model = time.perf_counter() - t0
     ann = ImageAnnotations(case.silhouette, case.falciform, case.ridge)
-    us = UltrasoundObservation(case.us_profile_px, case.us_scale, case.T_head_us0)
+    us = us_observation(case)
     probe = ProbeModel(case.probe_radius, case.head_length, case.transducer_length,
                        case.us_start)
     lup = estimate_pose(case.mask_head, case.K, case.dist, radius=case.probe_radius)

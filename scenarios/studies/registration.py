@@ -38,6 +38,7 @@ from twin.annotations import AnnotationNoise, RegistrationCase, registration_cas
 from twin.config import DeformationPreset, SceneConfig
 from twin.render import LaparoscopeRenderer
 from twin.sim import LaparoscopeCommand, Twin
+from twin.ultrasound.geometry import UltrasoundGeometry
 from twin.ultrasound.probe import UltrasoundProbe
 
 NOISE = AnnotationNoise(sigma_px=1.0, gap_fraction=0.1, n_gaps=2)
@@ -99,6 +100,14 @@ def make_case(spec: CaseSpec, seed: int, max_steps: int = 900
         frame = r.render()
     rng = np.random.default_rng(np.random.SeedSequence([seed, len(spec.name)]))
     return registration_case(twin, frame, us, target, noise=NOISE, rng=rng), frame.rgb
+
+
+def us_observation(case: RegistrationCase) -> UltrasoundObservation:
+    """The registration's ultrasound input of a case made by `make_case` (whose probe images
+    with the default `UltrasoundGeometry`, so that is the image size)."""
+    g = UltrasoundGeometry()
+    return UltrasoundObservation(case.us_profile_px, case.us_scale, case.T_head_us0,
+                                 image_size=(g.n_u, g.n_v))
 
 
 def _perturbed(T: np.ndarray, spec: CaseSpec, rng: np.random.Generator) -> np.ndarray:
@@ -166,7 +175,7 @@ def run_case(spec: CaseSpec, seed: int, out: Path) -> dict:
                      case.tumour_vertices, case.tumour_faces, case.landmarks)
     model = DeformableModel(pre)
     ann = ImageAnnotations(case.silhouette, case.falciform, case.ridge)
-    us = UltrasoundObservation(case.us_profile_px, case.us_scale, case.T_head_us0)
+    us = us_observation(case)
     probe = ProbeModel(case.probe_radius, case.head_length, case.transducer_length,
                        case.us_start)
     T0 = _perturbed(case.T_cam_preop_nominal, spec,

@@ -12,6 +12,10 @@ from algorithms.registration.refine import (
     ProbeModel,
     RefineOptions,
     UltrasoundObservation,
+    _best_theta,
+    _contact_mm,
+    _lup_branch,
+    _Problem,
     register,
     theta_of,
 )
@@ -73,3 +77,44 @@ def test_no_ultrasound_tumour_is_flagged_and_theta_faces_the_liver(setup) -> Non
     assert set(res.rounds[0]) == {"C1", "C2", "C3", "C4", "C5", "C6"}
     assert res.rounds[0]["C3"] < 0.1  # the contour is the model's own outline
     assert res.tumour_cam.shape == model.preop.tumour_vertices.shape
+
+
+
+def test_lup_branch_keeps_the_pose_whose_probe_touches_the_liver(setup) -> None:
+    # A head tilted towards the camera, lying on the liver. C3 has a valley along tilts about
+    # m = tip x h (LUP's ambiguity); a pose down the valley, off the liver, must be brought
+    # back to the touching one, and the touching one kept.
+    model, ann, _, _ = setup
+    pose = model.rest_pose(T_NOMINAL)
+    V = model.surface(pose)
+    axis = np.array([1.0, 0.0, 0.6]) / np.linalg.norm([1.0, 0.0, 0.6])  # tip deepest
+    probe = ProbeModel()
+    gt = xi_from_axis(V[int(np.argmin(V[:, 2]))] + [0.0, 0.0, -0.0055], axis)
+    us = UltrasoundObservation(np.zeros((0, 2)), np.array([1e-4, 1e-4]), T_HEAD_US0)
+    contour = silhouette_contour(gt[2:], axis, probe.radius, probe.head_length, K).outline
+    o = RefineOptions()
+    prob = _Problem(model, ann, K, contour, us, probe, o)
+
+    def gap_mm(xi: np.ndarray) -> float:
+        return _contact_mm(prob, pose, xi, _best_theta(prob, pose, xi))
+
+    g0 = gap_mm(gt)
+    loose = 0.5  # px: the exact contour's valley rises faster than a noisy one's
+    far = _lup_branch(prob, pose, gt, RefineOptions(contact_gap=1e-3 * g0 + 0.004,
+                                                    lup_c3_tol_px=loose))
+    assert prob.c3_mean_px(far) < prob.c3_mean_px(gt) + loose
+    assert gap_mm(far) > g0 + 2.0  # down the valley, off the liver
+    for start in (far, gt):
+        back = _lup_branch(prob, pose, start, RefineOptions(contact_gap=1e-3 * g0,
+                                                            lup_c3_tol_px=loose))
+        ang = np.degrees(np.arccos(np.clip(head_pose(back, 0.0)[:3, 2] @ axis, -1.0, 1.0)))
+        assert ang < 3.0 and np.linalg.norm(back[2:] - gt[2:]) < 0.0015
+
+
+def test_a_probe_pose_that_does_not_fit_its_contour_is_not_used(setup) -> None:
+    model, ann, xi, contour = setup
+    us = UltrasoundObservation(np.zeros((0, 2)), np.array([1e-4, 1e-4]), T_HEAD_US0)
+    res = register(model, ann, K, T_NOMINAL, contour + [25.0, 0.0], xi, us, ProbeModel(), FAST)
+    assert res.ok and "probe_unreliable" in res.flags
+    assert res.rounds[0]["C3"] > FAST.max_c3_px
+    np.testing.assert_array_equal(res.pose.U, res.base_pose.U)

@@ -250,3 +250,35 @@ def test_section_of_a_sphere_is_a_circle() -> None:
     rad = np.linalg.norm(sec.ends[..., :2] - C_LIVER[:2], axis=-1)
     np.testing.assert_allclose(rad, 0.04, atol=5e-4)
     assert sec.length() == pytest.approx(2 * np.pi * 0.04, rel=0.01)
+
+
+def test_tumour_leaving_the_image_is_compared_inside_the_field_of_view_only() -> None:
+    # The US image shows only x_us <= w of the section; the mask's outline then runs along
+    # the image border. Without the field of view C7 / C8 see a shift that is not there.
+    V, F = _box_tumour()
+    V = V + np.random.default_rng(2).normal(0, 5e-4, V.shape)  # no vertex on the plane
+    xi = xi_from_axis(np.array([-0.008, 0.003, 0.2]), np.array([0.0, 1.0, 0.0]))
+    T = terms.T_cam_us(xi, 0.0, 0.0, T_HEAD_US0)
+    full = terms.slice_tumour(V, F, T, spacing=2e-4)
+    w = float(full.centroid[0]) + 0.003
+    fov = np.array([w, 0.06])
+    border_y = full.points[full.points[:, 0] > w, 1]
+    border = np.column_stack([np.full(20, w), np.linspace(border_y.min(), border_y.max(), 20)])
+    seen = np.vstack([full.points[full.points[:, 0] <= w], border])  # what the image shows
+    prof = terms.profile_in_fov(seen, fov)
+    assert len(prof) < len(seen) and np.all(prof[:, 0] < w - 2e-4)
+    assert terms.c8_profile_position(seen, terms.slice_tumour(V, F, T)) > 0.002
+    sl = terms.slice_tumour(V, F, T, fov=fov)
+    assert np.all(sl.points[:, 0] <= w)
+    assert terms.c7_profile_shape(prof, sl) < 5e-4
+    assert terms.c8_profile_position(prof, sl) < 5e-4
+    r, J = terms.c8_residuals(prof, V, F, T, fov=fov)
+    assert np.linalg.norm(r) == pytest.approx(terms.c8_profile_position(prof, sl), abs=1e-9)
+    d = np.random.default_rng(1).normal(size=V.shape) * 1e-8
+    rp, _ = terms.c8_residuals(prof, V + d, F, T, fov=fov)
+    rm, _ = terms.c8_residuals(prof, V - d, F, T, fov=fov)
+    np.testing.assert_allclose((rp - rm) / 2, J @ d.ravel(), atol=1e-13)
+    # A section wholly outside the image is a miss, at its distance from the image.
+    out = terms.slice_tumour(V, F, T, fov=np.array([float(full.points[:, 0].min()) - 0.002,
+                                                    0.06]))
+    assert out.points.shape == (0, 2) and out.miss >= 0.002 - 1e-4

@@ -49,3 +49,16 @@ def test_quick_study_runs_end_to_end(tmp_path) -> None:
     assert (tmp_path / "p0_pneumo_ar.png").exists()
     assert r["mean"]["base_centroid_mm"] < 10.0
     assert r["mean"]["seconds"] < 60.0
+
+
+def test_ultrasound_input_carries_the_image_field_of_view() -> None:
+    from types import SimpleNamespace
+
+    from scenarios.studies.registration import us_observation
+    from twin.ultrasound.geometry import UltrasoundGeometry
+
+    g = UltrasoundGeometry()
+    case = SimpleNamespace(us_profile_px=np.zeros((0, 2)), us_scale=g.scale,
+                           T_head_us0=np.eye(4))
+    us = us_observation(case)
+    np.testing.assert_allclose(us.fov, [g.width, g.depth])
