@@ -239,10 +239,13 @@ def test_c8_jacobian_matches_finite_differences(seed: int) -> None:
     T = terms.T_cam_us(xi, float(rng.uniform(-0.5, 0.5)), 0.0, T_HEAD_US0)
     prof = rng.normal(0, 0.005, (40, 2)) + [0.01, 0.02]
     r, J = terms.c8_residuals(prof, V, F, T)
-    d = rng.normal(size=V.shape) * 1e-8
+    # C8 is piecewise smooth (the section's edges change where the plane crosses a vertex):
+    # a step of 1e-9 m keeps the central difference on one piece (1e-8 m crossed a kink
+    # for seed 27837).
+    d = rng.normal(size=V.shape) * 1e-9
     rp, _ = terms.c8_residuals(prof, V + d, F, T)
     rm, _ = terms.c8_residuals(prof, V - d, F, T)
-    np.testing.assert_allclose((rp - rm) / 2, J @ d.ravel(), atol=1e-13)
+    np.testing.assert_allclose((rp - rm) / 2, J @ d.ravel(), atol=1e-14)
 
 
 def test_section_of_a_sphere_is_a_circle() -> None:
