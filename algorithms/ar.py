@@ -229,3 +229,38 @@ def render_overlay(lap: NDArray[np.uint8], us_image: NDArray, T_cam_head: FloatA
         out[2:2 + ih, Ww - 2 - iw:Ww - 2] = inset[..., None]
         cv2.rectangle(out, (Ww - 3 - iw, 1), (Ww - 2, 2 + ih), o.outline_bgr, 1)
     return out
+
+
+def render_tumour_overlay(lap: NDArray[np.uint8], vertices_cam: FloatArray,
+                          faces: NDArray[np.int64], K: FloatArray, dist: FloatArray | None,
+                          colour: tuple[int, int, int] = (60, 220, 60), alpha: float = 0.55,
+                          outline_of: FloatArray | None = None) -> NDArray[np.uint8]:
+    """Full-tumour AR: a tumour mesh in the camera frame filled into the laparoscope image.
+
+    Args:
+        lap: (H, W, 3) uint8 RGB image (not modified).
+        vertices_cam: (N, 3) tumour vertices in the camera frame, metres (z > 0).
+        faces: (M, 3) triangles. K, dist: the laparoscope's intrinsics (OpenCV).
+        colour: fill colour; alpha: its opacity.
+        outline_of: optional (N, 3) vertices of another placement of the same mesh (e.g. the
+            GT tumour) whose silhouette is drawn in white.
+
+    Returns:
+        A new (H, W, 3) uint8 image.
+    """
+    def project(X: FloatArray) -> NDArray[np.int32]:
+        d = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64)
+        uv, _ = cv2.projectPoints(np.asarray(X, np.float64), np.zeros(3), np.zeros(3), K, d)
+        return np.round(uv.reshape(-1, 2) * 16).astype(np.int32)
+
+    over = lap.copy()
+    for tri in project(vertices_cam)[faces]:
+        cv2.fillConvexPoly(over, tri, colour, lineType=cv2.LINE_AA, shift=4)
+    img = cv2.addWeighted(over, alpha, lap, 1.0 - alpha, 0.0)
+    if outline_of is not None:
+        sil = np.zeros(img.shape[:2], np.uint8)
+        for tri in project(outline_of)[faces]:
+            cv2.fillConvexPoly(sil, tri, 1, shift=4)
+        contours, _ = cv2.findContours(sil, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(img, contours, -1, (255, 255, 255), 1, cv2.LINE_AA)
+    return img

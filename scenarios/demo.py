@@ -4,9 +4,13 @@ The probe sweeps the liver under force control, the laparoscope and the
 virtual ultrasound render, the tracker (LUP for 5 DoF, LARLUS for the sixth
 from the shaft, UKF filtering) estimates the probe pose from each frame's head
 and shaft masks, and the AR overlay of the ultrasound plane is drawn where the
-tracker's covariance gate allows. The run writes an MP4 (AR view beside the
-B-mode slice and the depth), error plots against GT and a Markdown report. The
-registration (issue 7) joins this loop when it lands.
+tracker's covariance gate allows. The first time the coupled ultrasound shows a
+tumour well, the preoperative model is registered to that moment's image,
+probe and ultrasound (thesis chapter 5; the base method and lines 1-4 in the
+quick run, all of Algorithm 5 otherwise) and its tumour is drawn into the
+laparoscope view from then on (full-tumour AR). The run writes an MP4 (AR view
+beside the B-mode slice and the depth), error plots against GT and a Markdown
+report.
 """
 
 from __future__ import annotations
@@ -24,10 +28,18 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from algorithms.ar import OverlayMode, UltrasoundPlane, render_overlay  # noqa: E402
+from algorithms.ar import (  # noqa: E402
+    OverlayMode,
+    UltrasoundPlane,
+    render_overlay,
+    render_tumour_overlay,
+)
 from algorithms.metrics import pose_errors  # noqa: E402
+from algorithms.registration.metrics import true_tre_mm  # noqa: E402
 from algorithms.tracking import ProbeTracker, TrackedPose  # noqa: E402
 from scenarios.policies import ContactSweep  # noqa: E402
+from scenarios.studies.registration import NOISE, register_case  # noqa: E402
+from twin.annotations import registration_case  # noqa: E402
 from twin.camera import CameraIntrinsics  # noqa: E402
 from twin.config import DeformationPreset, SceneConfig  # noqa: E402
 from twin.gt import ground_truth, ultrasound_ground_truth  # noqa: E402
@@ -39,6 +51,34 @@ _ERROR_NAMES = ("out_of_plane", "in_plane_lateral", "in_plane_depth", "in_plane_
                 "out_of_plane_rot", "self_rot")
 # The AR view shows each visualisation mode of thesis 4.4.4 in turn, 4 s each.
 _MODES = (OverlayMode.PLANE_OUTLINE, OverlayMode.BLENDED, OverlayMode.BLENDED_WITH_INSET)
+# The registration starts when the coupled ultrasound shows this many pixels of one tumour
+# (a section of about 5 x 5 mm at the default ultrasound geometry).
+_REGISTER_MIN_TUMOUR_PX = 300
+
+
+def _register(twin: Twin, frame, us: UltrasoundFrame, seed: int, full: bool) -> dict | None:
+    """Register the preoperative model to this moment when the coupled ultrasound shows a
+    tumour well (else None): the registered tumour in the camera frame and the scores."""
+    ids, counts = np.unique(us.tumour_ids[us.tumour_ids >= 0], return_counts=True)
+    if not us.coupled or not len(ids) or counts.max() < _REGISTER_MIN_TUMOUR_PX:
+        return None
+    target = int(ids[np.argmax(counts)])
+    case = registration_case(twin, frame, us, target, noise=NOISE,
+                             rng=np.random.default_rng(seed))
+    reg = register_case(case, case.T_cam_preop_nominal, seed, full=full)
+    res = reg.full or reg.contact
+    out = {"time": twin.time, "tumour": target, "method": "all terms" if reg.full else
+           "base + contact" if reg.contact else "base",
+           "seconds": round(reg.base.seconds + (res.seconds if res else 0.0), 1),
+           "base_tre_mm": true_tre_mm(reg.model.tumour(reg.base.pose), case.gt_tumour_vertices),
+           "faces": case.tumour_faces}
+    if res is None:
+        out.update(reason=reg.reason, show_ar=False,
+                   tumour_cam=reg.model.tumour(reg.base.pose))
+    else:
+        out.update(tre_mm=true_tre_mm(res.tumour_cam, case.gt_tumour_vertices),
+                   show_ar=bool(res.show_ar), flags=list(res.flags), tumour_cam=res.tumour_cam)
+    return out
 
 
 def _draw_axis(img: np.ndarray, intr: CameraIntrinsics, tip: np.ndarray, axis: np.ndarray,
@@ -67,12 +107,17 @@ def _ultrasound_panel(us: UltrasoundFrame, height: int) -> np.ndarray:
 
 
 def _compose(frame, us: UltrasoundFrame, gt: dict, tp: TrackedPose, intr: CameraIntrinsics,
-             head_length: float, t: float) -> np.ndarray:
-    """Left: the AR view (the ultrasound plane placed with the tracked 6-DoF pose), with
-    the GT (blue) and estimated (green) head axes and GT tumour outlines. Middle: the
-    B-mode slice. Right: metric depth with the probe masks."""
+             head_length: float, t: float, reg: dict | None) -> np.ndarray:
+    """Left: the AR view (the registered tumour, then the ultrasound plane placed with the
+    tracked 6-DoF pose), with the GT (blue) and estimated (green) head axes and GT tumour
+    outlines. Middle: the B-mode slice. Right: metric depth with the probe masks."""
     mode = _MODES[int(t // 4.0) % len(_MODES)]
     left = frame.rgb.copy()
+    if reg is not None:
+        # Green when the registration says AR may be shown, red when it flags a mismatch.
+        colour = (60, 220, 60) if reg["show_ar"] else (220, 60, 60)
+        left = render_tumour_overlay(left, reg["tumour_cam"], reg["faces"], intr.K, intr.dist,
+                                     colour, alpha=0.45)
     if tp.overlay_visible:
         plane = UltrasoundPlane(gt["T_head_us"], gt["us_scale"], us.bmode.shape[::-1])
         left = render_overlay(left, us.bmode, tp.T_cam_head, plane, intr.K, intr.dist, mode,
@@ -151,6 +196,7 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0) -> Path:
     frame_dt = steps * cfg.timestep
     n_frames = round(duration / frame_dt)
     rows, video = [], []
+    reg = None
     sim_s = render_s = track_s = 0.0
     with LaparoscopeRenderer(twin) as renderer:
         for _ in tqdm(range(n_frames), desc="demo", unit="frame"):
@@ -181,7 +227,10 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0) -> Path:
                 if tp.num_dof != 6:
                     row["self_rot"] = float("nan")
             rows.append(row)
-            video.append(_compose(frame, us, gt, tp, intr, cfg.probe.head_length, twin.time))
+            if reg is None:
+                reg = _register(twin, frame, us, seed, full=not quick)
+            video.append(_compose(frame, us, gt, tp, intr, cfg.probe.head_length, twin.time,
+                                  reg))
 
     imageio.mimwrite(out / "demo.mp4", video, fps=round(1 / frame_dt), macro_block_size=1)
     imageio.imwrite(out / "frame.png", video[len(video) // 2])
@@ -191,6 +240,8 @@ def run_demo(out: Path, quick: bool = False, seed: int = 0) -> Path:
     _plot(out, times, errors, force)
     summary = _summary(rows, errors, build_s, sim_s, render_s, track_s, n_frames * steps,
                        cfg.timestep, intr)
+    summary["registration"] = None if reg is None else {
+        k: v for k, v in reg.items() if k not in ("tumour_cam", "faces")}
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     report = out / "report.md"
     report.write_text(_report(summary, quick))
@@ -224,6 +275,22 @@ def _summary(rows, errors, build_s, sim_s, render_s, track_s, n_steps, dt, intr)
         "render_fps": round(len(rows) / render_s, 1),
         "tracker_ms_per_frame": round(1e3 * track_s / len(rows), 2),
     }
+
+
+def _registration_line(r: dict | None) -> str:
+    if r is None:
+        return ("Not run: the coupled ultrasound never showed a tumour section of "
+                f"{_REGISTER_MIN_TUMOUR_PX} pixels.")
+    head = (f"At t = {r['time']:.2f} s, with tumour {r['tumour']} in the ultrasound: "
+            f"{r['method']} in {r['seconds']} s. True TRE of the base method "
+            f"{r['base_tre_mm']['centroid_mm']:.2f} mm (centroid), "
+            f"{r['base_tre_mm']['surface_mm']:.2f} mm (mean surface)")
+    if "tre_mm" not in r:
+        return head + f"; the refinement did not run ({r['reason']})."
+    flags = f", flags: {', '.join(r['flags'])}" if r["flags"] else ""
+    return (head + f"; after the refinement {r['tre_mm']['centroid_mm']:.2f} mm and "
+            f"{r['tre_mm']['surface_mm']:.2f} mm{flags}. The registered tumour is drawn in "
+            f"{'green' if r['show_ar'] else 'red (AR should not be shown)'} from then on.")
 
 
 def _report(s: dict, quick: bool) -> str:
@@ -273,8 +340,12 @@ def _report(s: dict, quick: bool) -> str:
         f"ultrasound slice); "
         f"tracker {s['tracker_ms_per_frame']} ms/frame",
         "",
-        "Not in this demo yet: MSPDR (the shaft stays in view here), the iSAM2 filter and "
-        "the registration of the preoperative model (issue 7).",
+        "## Registration of the preoperative model (thesis chapter 5)",
+        "",
+        _registration_line(s["registration"]),
+        "",
+        "Not in this demo: MSPDR and its iSAM2 filter (the shaft stays in view here; see "
+        "`lustwin study tracking`).",
         "",
     ]
     return "\n".join(lines)

@@ -19,8 +19,9 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from algorithms.lup import estimate_pose
-from algorithms.registration.base import ImageAnnotations, reg_prp_to_lap
+from algorithms.ar import render_tumour_overlay
+from algorithms.lup import LupResult, estimate_pose
+from algorithms.registration.base import BaseResult, ImageAnnotations, reg_prp_to_lap
 from algorithms.registration.metrics import landmark_error_px, tre_us_contour_mm, true_tre_mm
 from algorithms.registration.model import DeformableModel, PreopModel
 from algorithms.registration.refine import (
@@ -123,29 +124,6 @@ def _perturbed(T: np.ndarray, spec: CaseSpec, rng: np.random.Generator) -> np.nd
     return out
 
 
-def _ar_image(rgb: np.ndarray, case: RegistrationCase, tumour_cam: np.ndarray,
-              show: bool) -> np.ndarray:
-    """Full-tumour AR: the registered tumour filled in green (red when AR should not be
-    shown), the GT tumour outline in white."""
-    img = rgb.copy()
-    over = img.copy()
-
-    def proj(X: np.ndarray) -> np.ndarray:
-        uv, _ = cv2.projectPoints(X, np.zeros(3), np.zeros(3), case.K, case.dist)
-        return np.round(uv.reshape(-1, 2) * 16).astype(np.int32)
-
-    colour = (60, 220, 60) if show else (220, 60, 60)
-    for t in proj(tumour_cam)[case.tumour_faces]:
-        cv2.fillConvexPoly(over, t, colour, lineType=cv2.LINE_AA, shift=4)
-    img = cv2.addWeighted(over, 0.55, img, 0.45, 0.0)
-    gt = np.zeros(img.shape[:2], np.uint8)
-    for t in proj(case.gt_tumour_vertices)[case.tumour_faces]:
-        cv2.fillConvexPoly(gt, t, 1, shift=4)
-    contours, _ = cv2.findContours(gt, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    cv2.drawContours(img, contours, -1, (255, 255, 255), 1, cv2.LINE_AA)
-    return img
-
-
 def _scores(case: RegistrationCase, model: DeformableModel, res: RefineResult | None,
             pose, ann: ImageAnnotations, us: UltrasoundObservation) -> dict:
     tum = model.tumour(pose)
@@ -166,11 +144,28 @@ def _scores(case: RegistrationCase, model: DeformableModel, res: RefineResult | 
     return out
 
 
-def run_case(spec: CaseSpec, seed: int, out: Path) -> dict:
-    """Make one case, register it three ways, score, write its AR image."""
-    t0 = time.perf_counter()
-    case, rgb = make_case(spec, seed)
-    t_case = time.perf_counter() - t0
+@dataclass
+class Registration:
+    """The three registrations of one case (Algorithm 5 line 1, lines 1-4, all of it)."""
+
+    model: DeformableModel
+    ann: ImageAnnotations
+    us: UltrasoundObservation
+    lup: LupResult
+    base: BaseResult
+    contact: RefineResult | None = None
+    full: RefineResult | None = None
+
+    @property
+    def reason(self) -> str:
+        """Why only the base method ran ('' when the refinement ran)."""
+        return "" if self.contact is not None else (self.lup.reason or self.base.reason)
+
+
+def register_case(case: RegistrationCase, T0: np.ndarray, seed: int,
+                  full: bool = True) -> Registration:
+    """Register `case` from the initial placement `T0` (camera <- preop): the base method,
+    then (when LUP and the base succeed) lines 1-4, then, if `full`, Algorithm 5."""
     pre = PreopModel(case.liver_vertices, case.liver_faces, case.tet_nodes, case.tets,
                      case.tumour_vertices, case.tumour_faces, case.landmarks)
     model = DeformableModel(pre)
@@ -178,32 +173,48 @@ def run_case(spec: CaseSpec, seed: int, out: Path) -> dict:
     us = us_observation(case)
     probe = ProbeModel(case.probe_radius, case.head_length, case.transducer_length,
                        case.us_start)
+    lup = estimate_pose(case.mask_head, case.K, case.dist, radius=case.probe_radius)
+    o = RefineOptions(seed=seed)
+    reg = Registration(model, ann, us, lup, reg_prp_to_lap(model, ann, case.K, T0, o.base))
+    if not lup.ok or not reg.base.ok:
+        return reg
+    keep = np.isin(lup.labels, ["line+", "line-", "cap"])
+    args = (model, ann, case.K, T0, lup.contour[keep], xi_from_lup(lup.tip, lup.axis), us,
+            probe)
+    reg.contact = register(*args, options=RefineOptions(max_rounds=0, seed=seed),
+                           base=reg.base)
+    if full:
+        reg.full = register(*args, options=o, base=reg.base)
+    return reg
+
+
+def run_case(spec: CaseSpec, seed: int, out: Path) -> dict:
+    """Make one case, register it three ways, score, write its AR image."""
+    t0 = time.perf_counter()
+    case, rgb = make_case(spec, seed)
+    t_case = time.perf_counter() - t0
     T0 = _perturbed(case.T_cam_preop_nominal, spec,
                     np.random.default_rng(np.random.SeedSequence([seed, 7, len(spec.name)])))
     t1 = time.perf_counter()
-    lup = estimate_pose(case.mask_head, case.K, case.dist, radius=case.probe_radius)
-    row: dict = {"case": spec.name, "evolution": spec.evolution, "lup_ok": lup.ok,
+    reg = register_case(case, T0, seed)
+    model, ann, us, base = reg.model, reg.ann, reg.us, reg.base
+    row: dict = {"case": spec.name, "evolution": spec.evolution, "lup_ok": reg.lup.ok,
                  "us_tumour": bool(len(case.us_profile_px)), "case_seconds": t_case}
-    o = RefineOptions(seed=seed)
-    base = reg_prp_to_lap(model, ann, case.K, T0, o.base)
     row["base"] = {**_scores(case, model, None, base.pose, ann, us), "ok": base.ok,
                    "seconds": base.seconds}
-    if not lup.ok or not base.ok:
-        row["reason"] = lup.reason or base.reason
+    if reg.full is None:
+        row["reason"] = reg.reason
         return row
-    keep = np.isin(lup.labels, ["line+", "line-", "cap"])
-    xi0 = xi_from_lup(lup.tip, lup.axis)
-    args = (model, ann, case.K, T0, lup.contour[keep], xi0, us, probe)
-    contact = register(*args, options=RefineOptions(max_rounds=0, seed=seed), base=base)
-    row["contact"] = _scores(case, model, contact, contact.pose, ann, us)
-    full = register(*args, options=o, base=base)
+    full = reg.full
+    row["contact"] = _scores(case, model, reg.contact, reg.contact.pose, ann, us)
     row["all"] = {**_scores(case, model, full, full.pose, ann, us),
                   "rounds": full.rounds, "show_ar": full.show_ar}
     row["seconds"] = time.perf_counter() - t1
     row["all"]["seconds"] = full.seconds
-    cv2.imwrite(str(out / f"{spec.name}_ar.png"),
-                cv2.cvtColor(_ar_image(rgb, case, full.tumour_cam, full.show_ar),
-                             cv2.COLOR_RGB2BGR))
+    colour = (60, 220, 60) if full.show_ar else (220, 60, 60)
+    ar = render_tumour_overlay(rgb, full.tumour_cam, case.tumour_faces, case.K, case.dist,
+                               colour, outline_of=case.gt_tumour_vertices)
+    cv2.imwrite(str(out / f"{spec.name}_ar.png"), cv2.cvtColor(ar, cv2.COLOR_RGB2BGR))
     return row
 
 

@@ -15,6 +15,7 @@ from algorithms.ar import (
     UltrasoundPlane,
     homography_error_px,
     render_overlay,
+    render_tumour_overlay,
     us_homography,
     us_points_cam,
 )
@@ -129,3 +130,28 @@ def test_inset_mode_shows_the_original_image(scene) -> None:
     rest[:ih + 4, 960 - 4 - iw:] = False
     np.testing.assert_array_equal(out[rest], blended[rest])
     assert math.isfinite(float(out.mean()))
+
+
+@settings(max_examples=10, deadline=None)
+@given(x=st.floats(-0.02, 0.02), y=st.floats(-0.01, 0.01), z=st.floats(0.08, 0.15),
+       r=st.floats(0.004, 0.012))
+def test_tumour_overlay_fills_the_projected_sphere(x, y, z, r):
+    import trimesh
+
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=r)
+    c = np.array([x, y, z])
+    lap = np.zeros((540, 960, 3), np.uint8)
+    img = render_tumour_overlay(lap, ball.vertices + c, ball.faces, K, None, (0, 200, 0),
+                                alpha=1.0, outline_of=ball.vertices + c + [0.01, 0, 0])
+    filled = img[..., 1] == 200
+    # The image of a sphere: a disc (ellipse near the centre) of radius f r / sqrt(z^2 - r^2)
+    # about the projection of its centre; its area and centroid match.
+    rad = K[0, 0] * r / math.sqrt(z * z - r * r)
+    centre = project_points(c[None], K)[0]
+    v, u = np.nonzero(filled)
+    assert abs(filled.sum() / (math.pi * rad * rad) - 1) < 0.08
+    assert np.hypot(u.mean() - centre[0], v.mean() - centre[1]) < 0.1 * rad + 1.0
+    # The outline of the shifted placement is white, to the right of the fill.
+    white = img.min(axis=2) > 150
+    assert white.any() and np.nonzero(white)[1].mean() > u.mean()
+    assert not np.any(lap)  # the input is not modified
