@@ -6,12 +6,16 @@ with uniform random actions until it terminates or its time limit truncates it. 
 counts non-finite values (observations, rewards, GT poses), instability resets
 (`info["unstable"]`, truncated episodes after `twin.sim.SimulationUnstable`) and
 exceptions, and measures env steps per second and the growth of the resident set
-after warm-up (from /proc/self/statm). Prints JSON.
+after warm-up (from /proc/self/statm), split, where malloc is glibc's, into the heap's
+bytes in use and its free but retained bytes (mallinfo2): a leak grows the first,
+allocator fragmentation only the second. Prints JSON.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import json
 import os
 import sys
@@ -29,6 +33,24 @@ def resident_mb() -> float:
     except (OSError, ValueError, IndexError):
         return float("nan")
     return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+class _MallInfo2(ctypes.Structure):
+    _fields_ = [(n, ctypes.c_size_t) for n in (
+        "arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks", "fsmblks", "uordblks",
+        "fordblks", "keepcost")]
+
+
+def heap_mb() -> tuple[float, float]:
+    """(in use, free but retained) MB of malloc's heap, all arenas, mmapped blocks in the
+    first (glibc mallinfo2; NaN elsewhere)."""
+    try:
+        f = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").mallinfo2
+    except (OSError, AttributeError):
+        return float("nan"), float("nan")
+    f.restype = _MallInfo2
+    m = f()
+    return (m.uordblks + m.hblkhd) / 2**20, m.fordblks / 2**20
 
 
 def _finite(x: Any) -> bool:
@@ -106,6 +128,7 @@ def soak(steps: int = 10_000, patients: tuple[int | None, ...] = (None, 1),
     state["env"] = -1
     new_episode()
     rss0 = resident_mb()
+    heap0 = heap_mb()
     samples = [rss0]
     t1 = time.perf_counter()
     for k in range(steps):
@@ -117,6 +140,7 @@ def soak(steps: int = 10_000, patients: tuple[int | None, ...] = (None, 1),
                       flush=True)
     wall = time.perf_counter() - t1
     rss1 = resident_mb()
+    heap1 = heap_mb()
     for env in envs:
         env.close()
     return {
@@ -129,6 +153,8 @@ def soak(steps: int = 10_000, patients: tuple[int | None, ...] = (None, 1),
         "rss_after_warmup_mb": round(rss0, 1), "rss_end_mb": round(rss1, 1),
         "rss_growth_mb": round(rss1 - rss0, 1),
         "rss_max_mb": round(max(samples + [rss1]), 1),
+        "heap_in_use_growth_mb": round(heap1[0] - heap0[0], 1),
+        "heap_free_growth_mb": round(heap1[1] - heap0[1], 1),
         "cpu_cores": os.cpu_count(),
     }
 

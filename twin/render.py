@@ -8,6 +8,8 @@ without multisampling, so that no pixel blends two object ids.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 from dataclasses import dataclass
 
@@ -33,6 +35,40 @@ def _headless_gl() -> None:
         from mujoco.egl import GLContext
 
         gl_context.GLContext = GLContext
+
+
+# glibc's default M_MMAP_THRESHOLD and M_TRIM_THRESHOLD (128 KiB), pinned; see
+# `pin_mmap_threshold`.
+MMAP_THRESHOLD = 128 * 1024
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # mallopt parameter numbers (malloc.h)
+_mmap_threshold_pinned = False
+
+
+def pin_mmap_threshold() -> bool:
+    """Keep glibc's malloc from raising its mmap threshold as a frame's arrays are freed.
+
+    glibc serves blocks above M_MMAP_THRESHOLD with mmap and, by default, raises the
+    threshold to the size of every mmapped block freed. A frame's transient arrays sit
+    just above 128 KiB (the (82, 140, 3) uint32 segmentation image MuJoCo's renderer
+    makes, 138 kB) up to ~1 MB (the B-mode filter planes), so after the first frames they
+    are carved from the brk heap and grow it, and interleaved with long-lived blocks they
+    fragment it: the heap's free part grew by ~3 MB per 1000 soak steps while the bytes
+    in use stayed flat (docs/envs.md, Reliability). Setting the threshold explicitly (to
+    the default) turns that adjustment off, so such an array that the heap's free space cannot hold
+    is mapped (and unmapped when freed) rather than growing the heap; the trim
+    threshold, raised with it (to twice the largest block freed, e.g. while the twin was
+    built), goes back to its default too, so a free top of the heap is returned.
+    Process-wide and idempotent; a no-op (False) where malloc is not glibc's.
+    """
+    global _mmap_threshold_pinned
+    if not _mmap_threshold_pinned:
+        try:
+            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            _mmap_threshold_pinned = bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)
+                                          and libc.mallopt(_M_TRIM_THRESHOLD, MMAP_THRESHOLD))
+        except (OSError, AttributeError):
+            return False
+    return _mmap_threshold_pinned
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,6 +97,7 @@ class LaparoscopeRenderer:
 
     def __init__(self, twin: Twin, show_shaft: bool = True) -> None:
         _headless_gl()
+        pin_mmap_threshold()
         self.twin = twin
         m = twin.model
         c = twin.canvas
