@@ -34,13 +34,12 @@ import json
 import math
 import sys
 import time
-import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from scenarios.scenario import PHYSICS_TIMESTEP, ScenarioError, load_scenario
+from scenarios.scenario import PHYSICS_TIMESTEP, ScenarioError, load_scenario, read_toml
 
 REGRESS_DIR = Path(__file__).resolve().parent.parent / "scenes" / "regress"
 DEFAULT_ESTIMATOR = "algorithms.tracking:ProbeTracker"
@@ -111,10 +110,7 @@ def load_suite(name_or_path: str | Path) -> Suite:
             names = sorted(p.stem for p in REGRESS_DIR.glob("*.toml"))
             raise ScenarioError(f"no suite {str(name_or_path)!r}; shipped suites: "
                                 f"{', '.join(names)}")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(f"{path}: not valid TOML: {err}") from None
+    data = read_toml(path)
     _check_keys(str(path), data, ("description", "tolerance", "case"))
     tol = data.get("tolerance", {})
     _check_keys(f"{path}: [tolerance]", tol, Tolerance.__slots__)

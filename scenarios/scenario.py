@@ -509,8 +509,12 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
         else:
             raise ScenarioError(f"no scenario file {str(path_or_name)!r}; shipped scenarios: "
                                 f"{', '.join(shipped_scenarios())}")
+    return scenario_from_dict(read_toml(path), name=path.stem, source=str(path))
+
+
+def read_toml(path: Path) -> dict:
+    """A TOML file's data (parsed, never evaluated); ScenarioError naming the file if bad."""
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as err:
         raise ScenarioError(f"{path}: not valid TOML: {err}") from None
-    return scenario_from_dict(data, name=path.stem, source=str(path))
