@@ -111,7 +111,7 @@ def build_mjcf(
     <material name="cavity_mat" texture="cavity_tex" texrepeat="3 3" specular="0.3"
               shininess="0.4"/>
     <material name="probe_mat" rgba="0.12 0.12 0.13 1" specular="0.8" shininess="0.9"/>
-    <material name="transducer_mat" rgba="0.55 0.55 0.5 1" specular="0.5" shininess="0.5"/>
+    <material name="head_mat" rgba="0.5 0.52 0.55 1" specular="0.5" shininess="0.6"/>
   </asset>
   <worldbody>
     <geom name="cavity_floor" type="plane" size="0.5 0.5 0.01" pos="0 0 {floor_z}"
@@ -154,7 +154,7 @@ def build_mjcf(
             <inertial pos="0 0 0" mass="0.005" diaginertia="1e-7 1e-7 1e-7"/>
             <body name="probe_head" pos="0 0 {hl}" gravcomp="1">
               <geom name="probe_head" type="capsule" fromto="0 0 {-hl} 0 0 0" size="{r}"
-                    material="probe_mat" mass="0.03" group="{GEOM_GROUP_HEAD}" condim="3"
+                    material="head_mat" mass="0.03" group="{GEOM_GROUP_HEAD}" condim="3"
                     contype="2" conaffinity="1"
                     friction="{mat.friction}"/>
               <site name="probe_tip" pos="0 0 0" size="0.001"/>

@@ -67,7 +67,8 @@ class Appearance:
     def __init__(self, twin: Twin) -> None:
         m = twin.model
         self.twin = twin
-        self._mat = {n: m.material(n).id for n in ("liver_mat", "cavity_mat", "probe_mat")}
+        self._mat = {n: m.material(n).id for n in ("liver_mat", "cavity_mat", "probe_mat",
+                                                        "head_mat")}
         self._light = m.light("laparoscope_light").id
         self._defaults = {
             "mat_rgba": m.mat_rgba.copy(), "mat_specular": m.mat_specular.copy(),
@@ -84,14 +85,18 @@ class Appearance:
         m, d = self.twin.model, self._defaults
         liver = np.clip(1.0 + rng.normal(0, 0.12, 3), 0.6, 1.0)
         cavity = np.clip(1.0 + rng.normal(0, 0.12, 3), 0.6, 1.0)
-        grey = rng.uniform(0.04, 0.35)
-        probe = np.clip(grey * (1 + rng.normal(0, 0.08, 3)), 0.0, 1.0)
+        # The twin's probe is one device: a dark shaft and a lighter head housing (as on
+        # clinical LUS probes), each varied in brightness and tint but never swapped.
+        probe = np.clip(rng.uniform(0.04, 0.25) * (1 + rng.normal(0, 0.08, 3)), 0.0, 1.0)
+        head = np.clip(rng.uniform(0.35, 0.7) * (1 + rng.normal(0, 0.08, 3)), 0.0, 1.0)
         li, ca, pr = self._mat["liver_mat"], self._mat["cavity_mat"], self._mat["probe_mat"]
+        hd = self._mat["head_mat"]
         m.mat_rgba[li, :3], m.mat_rgba[ca, :3], m.mat_rgba[pr, :3] = liver, cavity, probe
+        m.mat_rgba[hd, :3] = head
         m.mat_specular[li] = rng.uniform(0.2, 0.9)
         m.mat_shininess[li] = rng.uniform(0.3, 0.95)
-        m.mat_specular[pr] = rng.uniform(0.3, 1.0)
-        m.mat_shininess[pr] = rng.uniform(0.4, 1.0)
+        m.mat_specular[[pr, hd]] = rng.uniform(0.3, 1.0)
+        m.mat_shininess[[pr, hd]] = rng.uniform(0.4, 1.0)
         lt = self._light
         tint = np.clip(1 + rng.normal(0, 0.05, 3), 0.85, 1.0)
         m.light_diffuse[lt] = d["light_diffuse"][lt] * rng.uniform(0.6, 1.3) * tint
@@ -99,7 +104,8 @@ class Appearance:
         m.light_attenuation[lt] = d["light_attenuation"][lt] * rng.uniform(0.5, 1.5, 3)
         m.vis.headlight.ambient[:] = rng.uniform(0.02, 0.15) * np.ones(3)
         return {"liver_rgb": liver.tolist(), "cavity_rgb": cavity.tolist(),
-                "probe_rgb": probe.tolist(), "liver_specular": float(m.mat_specular[li]),
+                "probe_rgb": probe.tolist(), "head_rgb": head.tolist(),
+                "liver_specular": float(m.mat_specular[li]),
                 "probe_specular": float(m.mat_specular[pr]),
                 "light_gain": float(m.light_diffuse[lt].max() / d["light_diffuse"][lt].max()),
                 "ambient": float(m.vis.headlight.ambient[0])}

@@ -14,9 +14,9 @@ from algorithms.segmentation import DEFAULT_MODEL, ModelError, Segmenter, segmen
 from algorithms.segmentation.model import _probe_box, _upsample_window
 
 # Stated bound: mean head IoU of the shipped model on 4 fresh 960x540 twin frames. The shipped
-# model reaches 0.57 over the 180 held-out frames of `lustwin bench seg` (0.67 on these four),
-# short of the 0.90 target (docs/segmentation.md); this guards against regressions.
-HEAD_IOU_BOUND = 0.5
+# model reaches 0.93 over the 180 held-out frames of `lustwin bench seg` (0.90 on these four,
+# the worst 0.84; docs/segmentation.md); this guards against regressions.
+HEAD_IOU_BOUND = 0.8
 
 
 @pytest.fixture()
