@@ -67,7 +67,8 @@ def _vector_rate(scale: float, n_envs: int, n: int) -> float:
 
 
 def bench_env(quick: bool = False) -> dict:
-    """Env steps/s with and without rendering, one env and two in parallel, and the
+    """Env steps/s with and without rendering, one env and two and four in parallel (on a
+    machine with fewer cores than four, four processes share them), and the
     bare twin's physics for one env step (`frame_skip` timesteps) in the same run.
 
     Returns:
@@ -81,6 +82,7 @@ def bench_env(quick: bool = False) -> dict:
     render_gt, _, _ = _envrate(scale, render=True, full_gt=True, n=n)
     small, _, _ = _envrate(1 / 15, render=True, full_gt=True, n=n)
     two = _vector_rate(scale, 2, n)
+    four = _vector_rate(scale, 4, n)
     return {
         "cpu_cores": os.cpu_count(),
         "frame_skip": frame_skip,
@@ -93,6 +95,8 @@ def bench_env(quick: bool = False) -> dict:
         "env_render_full_gt_128x72_steps_per_s": round(small, 1),
         "async_2_env_render_steps_per_s": round(two, 1),
         "async_2_speedup": round(two / render, 2),
+        "async_4_env_render_steps_per_s": round(four, 1),
+        "async_4_speedup": round(four / render, 2),
         # Share of a rendering env step spent in the twin's physics.
         "physics_share_of_render_step": round(render / bare, 2),
     }
