@@ -12,6 +12,12 @@ RADIUS = 0.005
 LENGTH = 0.03
 
 
+def unit_rays(px: np.ndarray) -> np.ndarray:
+    """Unit viewing rays of (N, 2) undistorted pixels of `K_HALF`."""
+    r = np.c_[px, np.ones(len(px))] @ np.linalg.inv(K_HALF).T
+    return r / np.linalg.norm(r, axis=1, keepdims=True)
+
+
 def pose_from_params(u_px: float, v_px: float, depth: float, az: float, el: float,
                      K: np.ndarray = K_HALF) -> tuple[np.ndarray, np.ndarray]:
     """Tip at pixel (u_px, v_px) and depth `depth` (m); axis at azimuth `az` about the viewing

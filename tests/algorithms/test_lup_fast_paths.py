@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from lup_cases import K_HALF, LENGTH, RADIUS, visible_poses
+from lup_cases import K_HALF, LENGTH, RADIUS, unit_rays, visible_poses
 
 from algorithms.lup import estimate_pose_from_contour
 from algorithms.lup.contour import _outward_normals
@@ -35,17 +35,12 @@ from algorithms.lup.refine import (
 from algorithms.spherocylinder import silhouette_contour, silhouette_mask
 
 
-def _rays(px: np.ndarray) -> np.ndarray:
-    r = np.c_[px, np.ones(len(px))] @ np.linalg.inv(K_HALF).T
-    return r / np.linalg.norm(r, axis=1, keepdims=True)
-
-
 @settings(max_examples=20, deadline=None)
 @given(pose=visible_poses())
 def test_batched_hemisphere_generate_equals_the_scalar_solver(pose):
     tip, axis = pose
     c = silhouette_contour(tip, axis, RADIUS, LENGTH, K_HALF, None, n_cap=30)
-    s = _rays(c.cap)
+    s = unit_rays(c.cap)
     est = HemisphereEstimator(s, c.m_plus, c.m_minus, RADIUS)
     samples = draw_samples(len(s), 2, 200, np.random.default_rng(0))
     scalar = [fit_hemisphere_2pt(s[i], s[j], c.m_plus, c.m_minus, RADIUS) for i, j in samples]
@@ -60,7 +55,7 @@ def test_batched_hemisphere_generate_equals_the_scalar_solver(pose):
 def test_npt_normal_equations_equal_lstsq(pose):
     tip, axis = pose
     c = silhouette_contour(tip, axis, RADIUS, LENGTH, K_HALF, None, n_cap=30)
-    s = _rays(c.cap)
+    s = unit_rays(c.cap)
     w = np.random.default_rng(1).uniform(0.2, 1.0, len(s))
     for weights in (None, w):
         QT = np.r_[s + c.m_plus, s + c.m_minus]
@@ -109,7 +104,7 @@ def test_line_fast_paths():
 def test_refinement_jacobian_is_the_forward_difference_of_the_residuals(pose):
     tip, axis = pose
     c = silhouette_contour(tip, axis, RADIUS, LENGTH, K_HALF, None, n_line=20, n_cap=20)
-    rays = _rays(np.r_[c.cap, c.line_minus, c.line_plus])
+    rays = unit_rays(np.r_[c.cap, c.line_minus, c.line_plus])
     kind = np.r_[np.zeros(20), -np.ones(20), np.ones(20)].astype(np.int8)
     m, v = axis_frame(tip, axis)
     x0 = np.r_[tip, 0.0, 0.0]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
-from lup_cases import K_HALF, LENGTH, RADIUS, visible_poses
+from lup_cases import K_HALF, LENGTH, RADIUS, unit_rays, visible_poses
 
 from algorithms.lup import pose_from_lines_and_cap
 from algorithms.lup.hemisphere import (
@@ -15,11 +15,6 @@ from algorithms.lup.hemisphere import (
     fit_hemisphere_npt,
 )
 from algorithms.spherocylinder import silhouette_contour
-
-
-def _rays(px: np.ndarray) -> np.ndarray:
-    r = np.c_[px, np.ones(len(px))] @ np.linalg.inv(K_HALF).T
-    return r / np.linalg.norm(r, axis=1, keepdims=True)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -34,7 +29,7 @@ def test_minimal_solver_recovers_the_tip_and_satisfies_eq_3_1_to_3_3(pose, i, j)
     # (see test_mirror_pairs_are_degenerate); keep clear of them.
     assume(abs(i - j) >= 5 and abs(i + j - 49) >= 6)
     c = silhouette_contour(tip, axis, RADIUS, LENGTH, K_HALF, None, n_cap=50)
-    s = _rays(c.cap)
+    s = unit_rays(c.cap)
     est = fit_hemisphere_2pt(s[i], s[j], c.m_plus, c.m_minus, RADIUS)
     assert est is not None
     np.testing.assert_allclose(est, tip, atol=1e-10)
@@ -75,7 +70,7 @@ def test_minimal_solver_output_solves_eq_3_3_for_any_input(v):
 def test_n_point_least_squares_is_exact_on_exact_data(pose):
     tip, axis = pose
     c = silhouette_contour(tip, axis, RADIUS, LENGTH, K_HALF, None, n_cap=30)
-    s = _rays(c.cap)
+    s = unit_rays(c.cap)
     np.testing.assert_allclose(fit_hemisphere_npt(s, c.m_plus, c.m_minus, RADIUS), tip,
                                atol=1e-10)
     assert np.abs(cap_residuals(s, tip[None], RADIUS)).max() < 1e-12
@@ -94,7 +89,7 @@ def test_mirror_pairs_are_degenerate():
     # free in that plane: Q is singular and the solver declines rather than guess.
     tip = np.array([0.0, 0.0, 0.1])
     c = silhouette_contour(tip, np.array([1.0, 0.0, 0.0]), RADIUS, LENGTH, K_HALF, n_cap=50)
-    s = _rays(c.cap)
+    s = unit_rays(c.cap)
     for i in (2, 10, 20):
         assert fit_hemisphere_2pt(s[i], s[49 - i], c.m_plus, c.m_minus, RADIUS) is None
     assert fit_hemisphere_2pt(s[2], s[30], c.m_plus, c.m_minus, RADIUS) is not None
@@ -105,7 +100,7 @@ def test_mirror_pairs_are_degenerate():
 def test_lines_and_cap_give_tip_and_oriented_axis(pose, n):
     tip, axis = pose
     c = silhouette_contour(tip, axis, RADIUS, LENGTH, K_HALF, None, n_cap=32)
-    out = pose_from_lines_and_cap(c.m_plus, c.m_minus, _rays(c.cap[1:1 + n]), RADIUS)
+    out = pose_from_lines_and_cap(c.m_plus, c.m_minus, unit_rays(c.cap[1:1 + n]), RADIUS)
     assert out is not None
     np.testing.assert_allclose(out[0], tip, atol=1e-9)
     np.testing.assert_allclose(out[1], axis, atol=1e-9)
