@@ -47,6 +47,15 @@ _IMAGE_FIELDS = ("mask_head", "mask_shaft", "depth")
 FORCE_RANGE = 20.0
 
 
+def _noisy_image(img: np.ndarray, std: float, rng: np.random.Generator) -> np.ndarray:
+    """uint8 `img` plus zero-mean Gaussian noise of `std` grey levels, rounded and
+    clipped; `img` itself when `std` is 0."""
+    if not std:
+        return img
+    noisy = img + rng.normal(0.0, std, img.shape).astype(np.float32)
+    return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+
+
 def default_target_tumour(twin: Twin) -> int:
     """Index of the tumour nearest the right lobe's front (preop x, z = 25 mm, 0)."""
     c = np.array([t.vertices.mean(axis=0)[[0, 2]] for t in twin.patient.tumours])
@@ -332,17 +341,25 @@ class LusEnv(gym.Env):
         gt["external_acceleration"] = twin.external_acceleration()
         h, w = o.us_obs_shape
         obs: dict[str, Any] = {}
+        rng = self.np_random
         if o.observe_laparoscope:
-            obs["laparoscope"] = rgb
+            obs["laparoscope"] = _noisy_image(rgb, o.rgb_noise_std, rng)
         if o.observe_ultrasound:
             bmode = cv2.resize(us.bmode, (w, h), interpolation=cv2.INTER_AREA)
-            obs["ultrasound"] = bmode[..., None]
+            obs["ultrasound"] = _noisy_image(bmode, o.us_noise_std, rng)[..., None]
         if o.observe_joints:
+            joints = twin.probe_joints()
+            if any(o.joint_noise_std):
+                joints = joints + rng.normal(0.0, o.joint_noise_std)
             # Joint limits are soft constraints: clip the small overshoot into the space.
-            obs["joints"] = np.clip(twin.probe_joints(), self._lo, self._hi).astype(np.float32)
+            obs["joints"] = np.clip(joints, self._lo, self._hi).astype(np.float32)
         force = np.array([min(gt["contact_force"], FORCE_RANGE)], dtype=np.float32)
         if o.observe_force:
-            obs["force"] = force
+            sensed = force
+            if o.force_noise_std:
+                sensed = np.clip(force + rng.normal(0.0, o.force_noise_std), 0.0, FORCE_RANGE
+                                 ).astype(np.float32)
+            obs["force"] = sensed
         if o.obs_gt:
             g = {"T_cam_head": np.clip(gt["T_cam_head"], -1, 1).astype(np.float32),
                  "T_cam_shaft": np.clip(gt["T_cam_shaft"], -1, 1).astype(np.float32),

@@ -81,6 +81,15 @@ class EnvOptions:
         laparoscope_max_rates: laparoscope rates at action 1: rad/s, rad/s, m/s, rad/s.
         laparoscope_limits: (lo, hi) of the laparoscope's pivots (rad), insertion (m)
             and roll (rad).
+        rgb_noise_std: standard deviation of the zero-mean Gaussian noise added to the
+            laparoscope observation, grey levels (then rounded and clipped to 0-255).
+        us_noise_std: the same for the B-mode observation (after downsampling).
+        joint_noise_std: standard deviations of the joint readings' noise, in the joints'
+            units (rad, rad, m, rad, rad, rad; the order of `max_rates`).
+        force_noise_std: standard deviation of the force reading's noise, N.
+            Sensor noise touches the observation only: rewards, terminations and
+            `info` use the true values. Noise is drawn from `np_random` (so a seeded
+            reset repeats it) and only for a non-zero standard deviation.
     """
 
     intrinsics: CameraIntrinsics = field(default_factory=_default_intrinsics)
@@ -115,6 +124,10 @@ class EnvOptions:
     laparoscope_max_rates: tuple[float, float, float, float] = (0.1, 0.1, 0.02, 0.5)
     laparoscope_limits: tuple[tuple[float, float], ...] = (
         (-0.3, 0.3), (-0.3, 0.3), (0.06, 0.16), (-0.6, 0.6))
+    rgb_noise_std: float = 0.0
+    us_noise_std: float = 0.0
+    joint_noise_std: tuple[float, float, float, float, float, float] = (0.0,) * 6
+    force_noise_std: float = 0.0
 
     def __post_init__(self) -> None:
         # Enum fields accept their string values (gymnasium.make kwargs, CLI, scenario files).
@@ -153,5 +166,12 @@ class EnvOptions:
         if self.patient_seed is not None and not (isinstance(self.patient_seed, int)
                                                   and self.patient_seed >= 0):
             raise ValueError(f"patient_seed: None or an integer >= 0, got {self.patient_seed}")
+        for name in ("rgb_noise_std", "us_noise_std", "force_noise_std"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        jn = np.asarray(self.joint_noise_std, dtype=float)
+        if jn.shape != (6,) or not np.all(jn >= 0):
+            raise ValueError(f"joint_noise_std: six standard deviations >= 0 (rad, rad, m, "
+                             f"rad, rad, rad), got {self.joint_noise_std}")
         if not 0 < self.sweep_goal <= 1 or not self.sweep_radius > 0:
             raise ValueError("sweep_goal in (0, 1], sweep_radius > 0 m")

@@ -102,6 +102,40 @@ def test_gt_without_laparoscope_images_leaves_out_only_those():
     env.close()
 
 
+def test_sensor_noise_perturbs_only_the_observation_by_the_configured_amount():
+    noise = {"rgb_noise_std": 6.0, "us_noise_std": 4.0, "force_noise_std": 0.05,
+             "joint_noise_std": (0.01, 0.01, 0.002, 0.02, 0.02, 0.02)}
+    clean = gym.make("lustwin/FindTumour-v0")
+    noisy = gym.make("lustwin/FindTumour-v0", **noise)
+    clean.reset(seed=5)
+    noisy.reset(seed=5)
+    push = np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0], dtype=np.float32)  # into contact
+    for _ in range(20):
+        c_obs, _, _, _, c_info = clean.step(push)
+        n_obs, _, _, _, n_info = noisy.step(push)
+    assert c_info["coupled"]
+    assert noisy.observation_space.contains(n_obs)
+    # Same state underneath: the GT in info is untouched by the sensors' noise.
+    np.testing.assert_array_equal(c_info["gt"]["T_cam_head"], n_info["gt"]["T_cam_head"])
+    np.testing.assert_array_equal(c_info["gt"]["mask_head"], n_info["gt"]["mask_head"])
+    for key, std in (("laparoscope", 6.0), ("ultrasound", 4.0)):
+        d = n_obs[key].astype(float) - c_obs[key].astype(float)
+        inside = (c_obs[key] > 20) & (c_obs[key] < 235)  # away from clipping
+        assert inside.sum() > 1000
+        assert abs(d[inside].mean()) < 0.5
+        assert d[inside].std() == pytest.approx(std, rel=0.1), key
+    dj = (n_obs["joints"] - c_obs["joints"]) / np.asarray(noise["joint_noise_std"])
+    assert np.all(np.abs(dj) < 5) and np.any(dj != 0)
+    assert n_obs["force"][0] != c_obs["force"][0]
+    # A seeded reset repeats the noise.
+    again, _ = noisy.reset(seed=5)
+    first, _ = noisy.reset(seed=5)
+    for k in again:
+        assert np.array_equal(again[k], first[k]), k
+    clean.close()
+    noisy.close()
+
+
 def test_target_pose_actions_set_the_joint_targets():
     env = gym.make("lustwin/FindTumour-v0", action_mode="target_pose", **FAST).unwrapped
     env.reset(seed=0)
@@ -128,6 +162,10 @@ def test_options_refuse_bad_values_and_name_the_allowed_ones():
         EnvOptions(action_mode="velocity")
     with pytest.raises(ValueError, match="frame_skip"):
         EnvOptions(frame_skip=0)
+    with pytest.raises(ValueError, match="rgb_noise_std"):
+        EnvOptions(rgb_noise_std=-1.0)
+    with pytest.raises(ValueError, match="joint_noise_std"):
+        EnvOptions(joint_noise_std=(0.1, 0.1))
     assert EnvOptions(gt="full").gt is GTMode.FULL
     assert EnvOptions(action_mode="target_pose").action_mode is ActionMode.TARGET_POSE
 
