@@ -59,9 +59,15 @@ def pin_mmap_threshold() -> bool:
     threshold, raised with it (to twice the largest block freed, e.g. while the twin was
     built), goes back to its default too, so a free top of the heap is returned.
     Process-wide and idempotent; a no-op (False) where malloc is not glibc's.
+
+    The pin costs a rendering env step ~5-10 % (the mapped arrays are page-faulted in
+    each time). Set LUSTWIN_MALLOC_PIN=0 in the environment to keep glibc's dynamic
+    thresholds for short, speed-bound runs (the resident set then grows ~3 MB per
+    1000 rendering steps); malloc settings of the user's own (MALLOC_MMAP_THRESHOLD_,
+    MALLOC_TRIM_THRESHOLD_, GLIBC_TUNABLES) are left alone as well.
     """
     global _mmap_threshold_pinned
-    if not _mmap_threshold_pinned:
+    if not _mmap_threshold_pinned and _pin_wanted():
         try:
             libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
             _mmap_threshold_pinned = bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)
@@ -69,6 +75,14 @@ def pin_mmap_threshold() -> bool:
         except (OSError, AttributeError):
             return False
     return _mmap_threshold_pinned
+
+
+def _pin_wanted() -> bool:
+    env = os.environ
+    if env.get("LUSTWIN_MALLOC_PIN", "1").strip() == "0":
+        return False
+    return not any(k in env for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_",
+                                      "GLIBC_TUNABLES"))
 
 
 @dataclass(frozen=True, slots=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -73,6 +74,8 @@ libc.free.argtypes = [ctypes.c_void_p]
 libc.mallinfo2.restype = _MallInfo2
 if sys.argv[1] == "pinned":
     assert twin.render.pin_mmap_threshold()
+if sys.argv[1] == "opted_out":
+    assert not twin.render.pin_mmap_threshold()
 libc.free(libc.malloc(8 << 20))
 before = libc.mallinfo2().hblkhd
 p = libc.malloc(4 << 20)
@@ -85,10 +88,13 @@ def test_the_renderer_keeps_big_arrays_from_growing_the_brk_heap():
     if not np.isfinite(heap_mb()[0]):
         pytest.skip("malloc is not glibc's (no mallinfo2)")
 
-    def where(mode: str) -> str:
+    def where(mode: str, **env: str) -> str:
         out = subprocess.run([sys.executable, "-c", _WHERE_4MB, mode], check=True,
-                             capture_output=True, text=True, timeout=60)
+                             capture_output=True, text=True, timeout=60,
+                             env={**os.environ, **env})
         return out.stdout.strip()
 
     assert where("dynamic") == "heap"  # what the soak's growth came from
     assert where("pinned") == "mmap"
+    # A user's choice for speed: LUSTWIN_MALLOC_PIN=0 leaves glibc's dynamic threshold.
+    assert where("opted_out", LUSTWIN_MALLOC_PIN="0") == "heap"
