@@ -5,11 +5,19 @@ noise. The probe is first pushed onto the liver (rate actions, insertion at full
 speed for 0.8 s) so that contacts are part of every measured step; the measured
 steps then hold the pose (zero rates). A rendering step is one laparoscope frame and
 one ultrasound slice (with and without the mask/depth pass of the full GT).
+
+Issue 8's speed targets are per core: one rendering env on one core, and two processes
+on two cores. The one-core figures pin this process (and the threads its renderer
+starts, Mesa's llvmpipe among them) to one CPU; the parallel envs pin each worker
+process to a CPU of its own, round-robin over the CPUs this process may use.
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import os
+from collections.abc import Iterator
 
 import gymnasium as gym
 import numpy as np
@@ -24,7 +32,21 @@ _PUSH_STEPS = 20
 
 
 
-def _make(scale: float, render: bool, full_gt: bool) -> gym.Env:
+@contextlib.contextmanager
+def _one_core() -> Iterator[None]:
+    """Run the block on the first CPU this process may use (threads started inside it
+    inherit that); the CPU set is restored after."""
+    allowed = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(allowed)})
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, allowed)
+
+
+def _make(scale: float, render: bool, full_gt: bool, cpu: int | None = None) -> gym.Env:
+    if cpu is not None:
+        os.sched_setaffinity(0, {cpu})
     return gym.make(ENV_ID, intrinsics=CameraIntrinsics.laparoscope(scale=scale),
                     observe_laparoscope=render,
                     gt="full" if full_gt else "no_laparoscope_images")
@@ -53,7 +75,9 @@ def _envrate(scale: float, render: bool, full_gt: bool, n: int
 
 def _vector_rate(scale: float, n_envs: int, n: int) -> float:
     """Env steps/s summed over `n_envs` rendering envs in their own processes."""
-    fns = [lambda: _make(scale, True, False)] * n_envs
+    cpus = sorted(os.sched_getaffinity(0))
+    fns = [functools.partial(_make, scale, True, False, cpus[i % len(cpus)])
+           for i in range(n_envs)]
     envs = gym.vector.AsyncVectorEnv(fns, context="spawn")
     try:
         envs.reset(seed=list(range(n_envs)))
@@ -67,9 +91,10 @@ def _vector_rate(scale: float, n_envs: int, n: int) -> float:
 
 
 def bench_env(quick: bool = False) -> dict:
-    """Env steps/s with and without rendering, one env and two and four in parallel (on a
-    machine with fewer cores than four, four processes share them), and the
-    bare twin's physics for one env step (`frame_skip` timesteps) in the same run.
+    """Env steps/s with and without rendering, one env (on all cores and on one) and two
+    and four in parallel (on a machine with fewer cores than four, four processes share
+    them; speedups are against the one-core env), and the bare twin's physics for one
+    env step (`frame_skip` timesteps), all in the same run.
 
     Returns:
         A flat dict of figures; `*_steps_per_s` are env steps (40 ms of physics each).
@@ -80,6 +105,8 @@ def bench_env(quick: bool = False) -> dict:
     no_render, f0, bare = _envrate(scale, render=False, full_gt=False, n=n)
     render, f1, _ = _envrate(scale, render=True, full_gt=False, n=n)
     render_gt, _, _ = _envrate(scale, render=True, full_gt=True, n=n)
+    with _one_core():
+        one_core, _, _ = _envrate(scale, render=True, full_gt=False, n=n)
     small, _, _ = _envrate(1 / 15, render=True, full_gt=True, n=n)
     two = _vector_rate(scale, 2, n)
     four = _vector_rate(scale, 4, n)
@@ -93,10 +120,12 @@ def bench_env(quick: bool = False) -> dict:
         "env_render_steps_per_s": round(render, 1),
         "env_render_full_gt_steps_per_s": round(render_gt, 1),
         "env_render_full_gt_128x72_steps_per_s": round(small, 1),
+        "env_render_one_core_steps_per_s": round(one_core, 1),
         "async_2_env_render_steps_per_s": round(two, 1),
-        "async_2_speedup": round(two / render, 2),
+        # Issue 8: two processes on two cores against one env on one core.
+        "async_2_speedup": round(two / one_core, 2),
         "async_4_env_render_steps_per_s": round(four, 1),
-        "async_4_speedup": round(four / render, 2),
+        "async_4_speedup": round(four / one_core, 2),
         # Share of a rendering env step spent in the twin's physics.
         "physics_share_of_render_step": round(render / bare, 2),
     }
