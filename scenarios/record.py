@@ -1,16 +1,10 @@
-"""`lustwin record`: GT sequences of a scenario on disk (in parallel), and their reader.
+"""`lustwin record`: GT sequences of a scenario on disk, in parallel, resumable.
 
-Layout (format `lustwin-gt`, version `FORMAT_VERSION`; docs/recording.md):
-
-    OUT/manifest.json                 format, version, scenario, root seed, finished episodes
-    OUT/episode_0000/episode.json     this episode's seeds, randomised values and counts
-    OUT/episode_0000/gt.jsonl         one JSON object of numbers per frame
-    OUT/episode_0000/rgb/000000.png   laparoscope RGB (or rgb.mp4)  (stream "rgb")
-    OUT/episode_0000/masks/000000.png 0 none, 1 head, 2 shaft       (stream "masks")
-    OUT/episode_0000/depth/000000.npz depth float32 m, inf = none   (stream "depth")
-    OUT/episode_0000/bmode/000000.png B-mode uint8 (or bmode.mp4)   (stream "ultrasound")
-    OUT/episode_0000/labels/000000.npz us_labels, us_tumour_mask    (stream "labels")
-    OUT/episode_0000/geometry/000000.npz liver_vertices_cam, tumour_<i>_cam ("geometry")
+Each episode builds a fresh twin, runs the scenario's scripted surgery, and writes its
+frames in the `lustwin-gt` format of `scenarios.dataset` (docs/recording.md), which also
+reads them back (`load_dataset`, `load_episode`, re-exported here). When the scenario
+names estimators (`[estimators]`), they run on what `[sensors]` says they see, and their
+per-frame estimates are written next to the GT (`estimates.jsonl`).
 
 Each episode is recorded into a hidden `.episode_0000.partial` folder and renamed to
 `episode_0000` when it is complete, so an interruption loses only the episodes in
@@ -30,72 +24,54 @@ import shutil
 import sys
 import tempfile
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from scenarios.dataset import (
+    FORMAT,
+    FORMAT_VERSION,
+    IMAGE_DIRS,
+    READ_VERSIONS,
+    VIDEO_STREAMS,
+    Episode,
+    Video,
+    dataset_version,
+    estimate_row,
+    gt_row,
+    load_dataset,
+    load_episode,
+    write_frame,
+    write_json,
+)
 from scenarios.scenario import (
     FrameFormat,
     LeverMode,
     PolicyKind,
     Scenario,
     ScenarioError,
-    Stream,
     scenario_from_dict,
     scenario_to_dict,
 )
 
-FORMAT = "lustwin-gt"
-FORMAT_VERSION = 1
-# GT fields of gt.jsonl that are arrays, with their shapes (the rest are scalars).
-_ARRAY_FIELDS = {"K": (3, 3), "dist": (5,), "T_world_cam": (4, 4), "T_cam_head": (4, 4),
-                 "T_cam_shaft": (4, 4), "levers": (2,), "probe_joints": (6,),
-                 "T_head_us": (4, 4), "us_scale": (2,)}
-_SCALAR_FIELDS = ("frame", "time", "contact", "contact_force", "coupled", "coupled_fraction",
-                  "tumour_in_slice")
-_IMAGE_DIRS = {Stream.RGB: "rgb", Stream.MASKS: "masks", Stream.DEPTH: "depth",
-               Stream.ULTRASOUND: "bmode", Stream.LABELS: "labels", Stream.GEOMETRY: "geometry"}
-# Streams that MP4 stores as one video per episode (lossy); the rest stay lossless.
-_VIDEO_STREAMS = (Stream.RGB, Stream.ULTRASOUND)
+# The reader's names, importable from here as before the split into scenarios.dataset.
+__all__ = ["FORMAT", "FORMAT_VERSION", "READ_VERSIONS", "Episode", "advance",
+           "episode_seeds", "load_dataset", "load_episode", "randomised_scenario", "record",
+           "record_episode", "scenario_patient", "scene_config", "sweep_policy"]
 
 
-@dataclass(frozen=True, slots=True)
-class Episode:
-    """One recorded episode read back; a stream not recorded is None.
-
-    Attributes:
-        meta: the episode's `episode.json` (seeds, counts, sizes, label names).
-        gt: per frame, the GT record of gt.jsonl (arrays as numpy, shapes as DESIGN.md).
-        rgb: (T, H, W, 3) uint8.
-        mask_head, mask_shaft: (T, H, W) bool.
-        depth: (T, H, W) float32 m along +z of `cam`, inf where nothing is seen.
-        bmode: (T, h, w) uint8 B-mode images.
-        us_labels: (T, h, w) uint8; us_tumour_mask: (T, h, w) bool.
-        liver_vertices_cam: (T, V, 3); tumours_cam: per frame, one (M, 3) per tumour.
-    """
-
-    meta: dict[str, Any]
-    gt: list[dict[str, Any]]
-    rgb: np.ndarray | None
-    mask_head: np.ndarray | None
-    mask_shaft: np.ndarray | None
-    depth: np.ndarray | None
-    bmode: np.ndarray | None
-    us_labels: np.ndarray | None
-    us_tumour_mask: np.ndarray | None
-    liver_vertices_cam: np.ndarray | None
-    tumours_cam: list[list[np.ndarray]] | None
 
 
 def episode_seeds(scenario: Scenario, index: int) -> dict[str, int]:
-    """Seeds of episode `index` from `SeedSequence(seed, (index,))`: textures, speckle and
-    the scenario's randomisation (the first two words as before randomisation existed)."""
-    twin_seed, us_seed, rand_seed = np.random.SeedSequence(
-        scenario.seed, spawn_key=(index,)).generate_state(3, np.uint32)
+    """Seeds of episode `index` from `SeedSequence(seed, (index,))`: textures, speckle, the
+    scenario's randomisation and the sensors' noise (each word as before the next existed:
+    `generate_state` words do not depend on how many are asked for)."""
+    twin_seed, us_seed, rand_seed, sensor_seed = np.random.SeedSequence(
+        scenario.seed, spawn_key=(index,)).generate_state(4, np.uint32)
     return {"root": scenario.seed, "spawn_key": index, "twin": int(twin_seed),
-            "ultrasound": int(us_seed), "randomise": int(rand_seed)}
+            "ultrasound": int(us_seed), "randomise": int(rand_seed),
+            "sensors": int(sensor_seed)}
 
 
 def _front_tumour_xz(patient) -> tuple[float, float]:
@@ -143,31 +119,6 @@ def randomised_scenario(scenario: Scenario, seed: int, patient
     return dataclasses.replace(scenario, scene=sc, probe=pr, laparoscope=lp), draws
 
 
-def _write_json(path: Path, data: Any) -> None:
-    """Write JSON atomically (a crash leaves the old file or none, never half of one)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1, allow_nan=False))
-    os.replace(tmp, path)
-
-
-def _imwrite(path: Path, img: np.ndarray) -> None:
-    import cv2
-
-    if not cv2.imwrite(str(path), img):
-        raise OSError(f"could not write {path}")
-
-
-def _gt_row(index: int, gt: dict[str, Any], us_fraction: float, tumour: bool) -> dict:
-    row: dict[str, Any] = {"frame": index, "time": float(gt["time"]),
-                           "contact": bool(gt["contact"]),
-                           "contact_force": float(gt["contact_force"]),
-                           "coupled": bool(gt["coupled"]), "coupled_fraction": us_fraction,
-                           "tumour_in_slice": tumour}
-    for k in _ARRAY_FIELDS:
-        row[k] = np.asarray(gt[k], dtype=float).tolist()
-    return row
-
-
 def scene_config(scenario: Scenario):
     """The twin's `SceneConfig` for `scenario` (intrinsics, deformation, tumour growth)."""
     from twin.camera import CameraIntrinsics
@@ -177,28 +128,6 @@ def scene_config(scenario: Scenario):
     return SceneConfig(intrinsics=CameraIntrinsics.laparoscope(scale=sc.image_scale),
                        deformation=sc.deformation, deformation_strength=sc.deformation_strength,
                        tumour_scale=sc.tumour_scale)
-
-
-class _Video:
-    """An H.264 MP4 of uint8 frames, padded by edge replication to even sizes (4:2:0
-    chroma needs them); the reader crops back to the size in episode.json."""
-
-    def __init__(self, path: Path, fps: float) -> None:
-        import imageio.v2 as imageio
-
-        self._w = imageio.get_writer(path, format="FFMPEG", fps=fps, codec="libx264",
-                                     quality=8, pixelformat="yuv420p", macro_block_size=1,
-                                     ffmpeg_log_level="error")
-
-    def append(self, img: np.ndarray) -> None:
-        if img.ndim == 2:
-            img = np.repeat(img[..., None], 3, axis=2)
-        h, w = img.shape[:2]
-        img = np.pad(img, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
-        self._w.append_data(np.ascontiguousarray(img))
-
-    def close(self) -> None:
-        self._w.close()
 
 
 _PATIENTS: dict[int | None, Any] = {}
@@ -214,6 +143,32 @@ def scenario_patient(seed: int | None):
     return _PATIENTS[seed]
 
 
+def sweep_policy(twin, scenario: Scenario):
+    """The scenario's scripted probe policy on `twin`."""
+    from scenarios.policies import ContactSweep
+
+    pr = scenario.probe
+    if pr.policy is not PolicyKind.CONTACT_SWEEP:  # the only policy today
+        raise ValueError(f"unknown policy {pr.policy}")
+    return ContactSweep(twin, force_target=pr.force_target, period=pr.period,
+                        centre_xz=pr.centre_xz, radii_xz=pr.radii_xz)
+
+
+def advance(twin, policy, scenario: Scenario, steps: int) -> None:
+    """`steps` physics steps of the scripted surgery: the laparoscope's motion, the policy
+    on the measured contact force, lever l2 as the scenario says."""
+    pr, lap, dt = scenario.probe, scenario.laparoscope, twin.config.timestep
+    for _ in range(steps):
+        t = twin.time
+        twin.set_laparoscope(lap.command(t))
+        cmd = policy(t, twin.contact()[1], dt)
+        if pr.lever_l2 is LeverMode.MOVED:
+            l2 = pr.lever_l2_amplitude * math.sin(2 * math.pi * t / pr.lever_l2_period)
+            cmd = dataclasses.replace(cmd, lever_l2=l2)
+        twin.set_probe(cmd)
+        twin.step()
+
+
 def record_episode(scenario: Scenario, index: int, folder: Path,
                    on_frame: Callable[[], None] | None = None) -> dict[str, Any]:
     """Run episode `index` of `scenario` and write it into the new folder `folder`.
@@ -221,13 +176,14 @@ def record_episode(scenario: Scenario, index: int, folder: Path,
     Returns:
         Its `episode.json` mapping (written by the caller, which makes the episode final).
     """
-    from scenarios.policies import ContactSweep
+    from scenarios.sensors import EstimationLoop, estimator_factory
     from twin.gt import ground_truth, ultrasound_ground_truth
     from twin.render import LaparoscopeRenderer
     from twin.sim import Twin
     from twin.ultrasound import UltrasoundProbe
 
     seeds = episode_seeds(scenario, index)
+    version = dataset_version(scenario)
     patient = scenario_patient(scenario.patient.seed)
     scenario, draws = randomised_scenario(scenario, seeds["randomise"], patient)
     rc = scenario.record
@@ -235,79 +191,55 @@ def record_episode(scenario: Scenario, index: int, folder: Path,
     mp4 = rc.frames is FrameFormat.MP4
     folder.mkdir(parents=True)
     for s in streams:
-        if not (mp4 and s in _VIDEO_STREAMS):
-            (folder / _IMAGE_DIRS[s]).mkdir()
+        if not (mp4 and s in VIDEO_STREAMS):
+            (folder / IMAGE_DIRS[s]).mkdir()
     cfg = scene_config(scenario)
     twin = Twin(patient=patient, config=cfg, seed=seeds["twin"])
-    pr, lap = scenario.probe, scenario.laparoscope
-    if pr.policy is not PolicyKind.CONTACT_SWEEP:  # the only policy today
-        raise ValueError(f"unknown policy {pr.policy}")
-    policy = ContactSweep(twin, force_target=pr.force_target, period=pr.period,
-                          centre_xz=pr.centre_xz, radii_xz=pr.radii_xz)
+    policy = sweep_policy(twin, scenario)
     probe = UltrasoundProbe(twin, seed=seeds["ultrasound"])
-    dt = cfg.timestep
+    loop = EstimationLoop(scenario, cfg, seeds["sensors"],
+                          estimator_factory(scenario.estimators))
     steps, n_frames = rc.steps_per_frame, rc.n_frames
-    videos = {s: _Video(folder / f"{_IMAGE_DIRS[s]}.mp4", rc.frame_rate)
-              for s in _VIDEO_STREAMS if mp4 and s in streams}
-    twin.set_laparoscope(lap.command(twin.time))
+    videos = {s: Video(folder / f"{IMAGE_DIRS[s]}.mp4", rc.frame_rate)
+              for s in VIDEO_STREAMS if mp4 and s in streams}
+    twin.set_laparoscope(scenario.laparoscope.command(twin.time))
+    est_file = (folder / "estimates.jsonl").open("w") if loop.estimates else None
     try:
         with LaparoscopeRenderer(twin, show_shaft=scenario.scene.show_shaft) as renderer, \
                 (folder / "gt.jsonl").open("w") as gt_file:
             for k in range(n_frames):
-                for _ in range(steps):
-                    t = twin.time
-                    twin.set_laparoscope(lap.command(t))
-                    cmd = policy(t, twin.contact()[1], dt)
-                    if pr.lever_l2 is LeverMode.MOVED:
-                        l2 = pr.lever_l2_amplitude * math.sin(2 * math.pi * t
-                                                              / pr.lever_l2_period)
-                        cmd = dataclasses.replace(cmd, lever_l2=l2)
-                    twin.set_probe(cmd)
-                    twin.step()
+                advance(twin, policy, scenario, steps)
                 frame = renderer.render()
                 us = probe.frame()
                 gt = ground_truth(twin, frame) | ultrasound_ground_truth(us)
-                _write_frame(folder, k, streams, videos, frame, us, gt)
-                row = _gt_row(k, gt, float(us.coupled_fraction), bool(us.tumour_mask.any()))
+                rgb = loop.sense_rgb(frame.rgb)
+                write_frame(folder, k, streams, videos, rgb, frame, us, gt)
+                row = gt_row(k, gt, float(us.coupled_fraction), bool(us.tumour_mask.any()))
                 gt_file.write(json.dumps(row, allow_nan=False) + "\n")
+                if est_file is not None:
+                    res = loop.update(twin, rgb, frame.mask_head, frame.mask_shaft)
+                    est_file.write(json.dumps(estimate_row(k, twin.time, res),
+                                              allow_nan=False) + "\n")
                 if on_frame is not None:
                     on_frame()
     finally:
         for v in videos.values():
             v.close()
+        if est_file is not None:
+            est_file.close()
     intr = cfg.intrinsics
-    return {"format": FORMAT, "format_version": FORMAT_VERSION, "index": index,
+    meta = {"format": FORMAT, "format_version": version, "index": index,
             "scenario": scenario.name, "seeds": seeds, "randomised": draws,
             "frames": n_frames, "frame_rate": rc.frame_rate, "steps_per_frame": steps,
-            "timestep": dt, "image_size": [intr.width, intr.height],
+            "timestep": cfg.timestep, "image_size": [intr.width, intr.height],
             "us_size": [int(probe.geometry.n_u), int(probe.geometry.n_v)],
             "streams": sorted(s.value for s in streams), "frame_format": rc.frames.value,
             "tumours": len(twin.tumours_intraop),
             "label_names": {str(k): v for k, v in probe.label_names.items()}}
-
-
-def _write_frame(folder: Path, k: int, streams, videos, frame, us, gt) -> None:
-    name = f"{k:06d}"
-    if Stream.RGB in videos:
-        videos[Stream.RGB].append(frame.rgb)
-    elif Stream.RGB in streams:
-        _imwrite(folder / "rgb" / f"{name}.png", frame.rgb[..., ::-1])
-    if Stream.MASKS in streams:
-        masks = frame.mask_head.astype(np.uint8) + 2 * frame.mask_shaft.astype(np.uint8)
-        _imwrite(folder / "masks" / f"{name}.png", masks)
-    if Stream.DEPTH in streams:
-        np.savez_compressed(folder / "depth" / f"{name}.npz", depth=frame.depth)
-    if Stream.ULTRASOUND in videos:
-        videos[Stream.ULTRASOUND].append(us.bmode)
-    elif Stream.ULTRASOUND in streams:
-        _imwrite(folder / "bmode" / f"{name}.png", us.bmode)
-    if Stream.LABELS in streams:
-        np.savez_compressed(folder / "labels" / f"{name}.npz", us_labels=us.labels,
-                            us_tumour_mask=us.tumour_mask)
-    if Stream.GEOMETRY in streams:
-        tum = {f"tumour_{i}_cam": v for i, v in enumerate(gt["tumours_cam"])}
-        np.savez_compressed(folder / "geometry" / f"{name}.npz",
-                            liver_vertices_cam=gt["liver_vertices_cam"], **tum)
+    if version >= 2:
+        meta["estimates"] = loop.estimates
+        meta["estimator"] = loop.description
+    return meta
 
 
 def _finished(folder: Path, scenario: Scenario) -> dict[str, Any] | None:
@@ -316,7 +248,7 @@ def _finished(folder: Path, scenario: Scenario) -> dict[str, Any] | None:
         meta = json.loads((folder / "episode.json").read_text())
     except (OSError, ValueError):
         return None
-    ok = (meta.get("format_version") == FORMAT_VERSION
+    ok = (meta.get("format_version") == dataset_version(scenario)
           and meta.get("frames") == scenario.record.n_frames)
     return meta if ok else None
 
@@ -328,7 +260,7 @@ def _partial(out_dir: Path, index: int) -> Path:
 def _finish(out_dir: Path, index: int, meta: dict[str, Any]) -> None:
     """Make a complete partial folder final: episode.json, then one rename."""
     tmp = _partial(out_dir, index)
-    _write_json(tmp / "episode.json", meta)
+    write_json(tmp / "episode.json", meta)
     final = out_dir / f"episode_{index:04d}"
     if final.exists():
         shutil.rmtree(final)
@@ -409,12 +341,13 @@ def record(scenario: Scenario, episodes: int, out_dir: Path, progress: bool = Tr
     out_dir.mkdir(parents=True, exist_ok=True)
     manifest_path = out_dir / "manifest.json"
     sdict = scenario_to_dict(scenario)
+    version = dataset_version(scenario)
     if manifest_path.exists():
         old = json.loads(manifest_path.read_text())
-        if old.get("format_version") != FORMAT_VERSION or old.get("scenario") != sdict:
+        if old.get("format_version") != version or old.get("scenario") != sdict:
             raise ValueError(f"{out_dir} holds a dataset of another scenario or format "
                              f"version; record into an empty folder")
-    manifest = {"format": FORMAT, "format_version": FORMAT_VERSION, "scenario": sdict,
+    manifest = {"format": FORMAT, "format_version": version, "scenario": sdict,
                 "seed": scenario.seed, "episodes": []}
     todo, done = [], {}
     for i in range(episodes):
@@ -433,7 +366,7 @@ def record(scenario: Scenario, episodes: int, out_dir: Path, progress: bool = Tr
         _finish(out_dir, i, meta)
         done[i] = meta
         manifest["episodes"] = [_entry(done[j]) for j in sorted(done)]
-        _write_json(manifest_path, manifest)
+        write_json(manifest_path, manifest)
 
     n_workers = min(len(todo), workers or os.cpu_count() or 1)
     n = scenario.record.n_frames
@@ -448,7 +381,7 @@ def record(scenario: Scenario, episodes: int, out_dir: Path, progress: bool = Tr
     else:
         _record_pool(n_workers, sdict, todo, out_dir, finished, progress, scenario.name)
     manifest["episodes"] = [_entry(done[j]) for j in sorted(done)]
-    _write_json(manifest_path, manifest)
+    write_json(manifest_path, manifest)
     return manifest_path
 
 
@@ -543,100 +476,3 @@ def run(args: argparse.Namespace) -> int:
         return 2
     print(f"recorded into {manifest.parent} (manifest: {manifest.name})")
     return 0
-
-
-def load_dataset(out_dir: Path) -> tuple[Scenario, list[Path]]:
-    """The scenario of a dataset and its finished episode folders, in order."""
-    out_dir = Path(out_dir)
-    manifest = json.loads((out_dir / "manifest.json").read_text())
-    if manifest.get("format") != FORMAT or manifest.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{out_dir}: not a {FORMAT} v{FORMAT_VERSION} dataset")
-    scenario = scenario_from_dict(manifest["scenario"], source=str(out_dir / "manifest.json"))
-    return scenario, [out_dir / e["dir"] for e in manifest["episodes"]]
-
-
-def _stack(paths: list[Path], read) -> np.ndarray:
-    return np.stack([read(p) for p in paths])
-
-
-def _png(path: Path) -> np.ndarray:
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise OSError(f"could not read {path}")
-    return img
-
-
-def _video(path: Path, frames: int, height: int, width: int) -> np.ndarray:
-    """(frames, height, width, 3) uint8 frames of an episode's MP4, cropped of padding."""
-    import imageio.v2 as imageio
-
-    with imageio.get_reader(path, format="FFMPEG") as reader:
-        out = np.stack([f[:height, :width] for f in reader])
-    if len(out) != frames:
-        raise ValueError(f"{path}: {len(out)} frames for {frames}")
-    return out
-
-
-def _npz(path: Path) -> dict[str, np.ndarray]:
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
-
-
-def load_episode(folder: Path) -> Episode:
-    """Read a finished episode folder back into arrays and GT records.
-
-    Raises:
-        ValueError: the folder is not a finished episode of this format version.
-    """
-    folder = Path(folder)
-    try:
-        meta = json.loads((folder / "episode.json").read_text())
-    except OSError:
-        raise ValueError(f"{folder}: no episode.json, not a finished episode") from None
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{folder}: format version {meta.get('format_version')}, "
-                         f"this reader reads {FORMAT_VERSION}")
-    gt = []
-    for line in (folder / "gt.jsonl").read_text().splitlines():
-        row = json.loads(line)
-        rec = {k: row[k] for k in _SCALAR_FIELDS}
-        for k, shape in _ARRAY_FIELDS.items():
-            rec[k] = np.asarray(row[k], dtype=float).reshape(shape)
-        gt.append(rec)
-    if len(gt) != meta["frames"]:
-        raise ValueError(f"{folder}: {len(gt)} GT rows for {meta['frames']} frames")
-    streams = set(meta["streams"])
-    names = [f"{k:06d}" for k in range(meta["frames"])]
-
-    def files(sub: str, ext: str) -> list[Path]:
-        return [folder / sub / f"{n}.{ext}" for n in names]
-
-    rgb = masks = depth = bmode = labels = tumour = liver = tumours = None
-    mp4 = meta.get("frame_format", FrameFormat.PNG.value) == FrameFormat.MP4.value
-    W, H = meta["image_size"]
-    w, h = meta["us_size"]
-    if Stream.RGB.value in streams:
-        rgb = (_video(folder / "rgb.mp4", meta["frames"], H, W) if mp4
-               else _stack(files("rgb", "png"), lambda p: _png(p)[..., ::-1]))
-    if Stream.MASKS.value in streams:
-        masks = _stack(files("masks", "png"), _png)
-    if Stream.DEPTH.value in streams:
-        depth = _stack(files("depth", "npz"), lambda p: _npz(p)["depth"])
-    if Stream.ULTRASOUND.value in streams:
-        bmode = (_video(folder / "bmode.mp4", meta["frames"], h, w)[..., 0] if mp4
-                 else _stack(files("bmode", "png"), _png))
-    if Stream.LABELS.value in streams:
-        z = [_npz(p) for p in files("labels", "npz")]
-        labels = np.stack([x["us_labels"] for x in z])
-        tumour = np.stack([x["us_tumour_mask"] for x in z])
-    if Stream.GEOMETRY.value in streams:
-        z = [_npz(p) for p in files("geometry", "npz")]
-        liver = np.stack([x["liver_vertices_cam"] for x in z])
-        tumours = [[x[f"tumour_{i}_cam"] for i in range(meta["tumours"])] for x in z]
-    return Episode(meta=meta, gt=gt, rgb=rgb,
-                   mask_head=None if masks is None else masks == 1,
-                   mask_shaft=None if masks is None else masks == 2,
-                   depth=depth, bmode=bmode, us_labels=labels, us_tumour_mask=tumour,
-                   liver_vertices_cam=liver, tumours_cam=tumours)

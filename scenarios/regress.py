@@ -3,9 +3,13 @@
 A suite (`scenes/regress/SUITE.toml`, data only) lists cases: a shipped scenario (or a
 scenario file) with a shorter duration, image size and frame rate, and the stored
 baseline of each metric. Each case runs the scenario's scripted surgery in the twin and
-feeds every laparoscope frame's exact head and shaft masks to the estimator (by
-default `algorithms.tracking.ProbeTracker`: LUP for 5 DoF, LARLUS or MSPDR for the
-sixth, UKFs), then scores its poses against the GT with `algorithms.metrics.pose_errors`.
+feeds every laparoscope frame's head and shaft masks, as the scenario's `[sensors]` say
+(exact by default, noisy, or segmented from the RGB), to the scenario's `[estimators]`
+(by default `algorithms.tracking.ProbeTracker`: LUP for 5 DoF, LARLUS or MSPDR for the
+sixth, UKFs; `--estimator` overrides), then scores its poses against the GT with
+`algorithms.metrics.pose_errors`. The sensors and the estimator of one episode
+(`scenarios.sensors.EstimationLoop`) are shared with `lustwin record`, which writes the
+estimates next to the GT.
 
 Metrics per case: `pose_rate` and `six_dof_rate` (fractions of frames with a pose, with a
 6-DoF pose; higher is better) and the mean absolute errors of thesis Sec. 2.4.1,
@@ -13,23 +17,26 @@ Metrics per case: `pose_rate` and `six_dof_rate` (fractions of frames with a pos
 regresses when it falls below `baseline - rate_abs`; an error when it exceeds
 `baseline * (1 + error_rel) + error_abs_mm` (or `_deg`); improvements always pass.
 
-Estimator interface (`--estimator module:callable`, imported only when named):
+Estimator interface (`--estimator module:callable`, or `[estimators] entry_point` in the
+scenario; imported only when named there):
 
     factory(K, dist, rng=rng) -> estimator
         K: (3, 3) intrinsics; dist: (5,) OpenCV distortion of the laparoscope images;
         rng: a numpy Generator (seeded per case).
-    estimator.update(mask_head, mask_shaft, timestamp) -> result
+    estimator.update(mask_head, mask_shaft, timestamp[, levers=levers]) -> result
         mask_head: (H, W) bool; mask_shaft: (H, W) bool, or None when the scenario hides
-        the shaft; timestamp: s, increasing.
+        the shaft; timestamp: s, increasing; levers: (2,) lever readings l1, l2 in rad
+        (with `[sensors] lever_noise_deg` noise), passed only when `[sensors]
+        joint_readings = true`.
     result.T_cam_head: (4, 4) head pose in the laparoscope frame (OpenCV), or None.
     result.num_dof: 5 (self-rotation unknown) or 6; 6 when absent.
+    result.method, result.reason: optional; recorded as strings by `lustwin record`.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import json
 import math
 import sys
@@ -39,7 +46,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from scenarios.scenario import PHYSICS_TIMESTEP, ScenarioError, load_scenario, read_toml
+import numpy as np
+
+from scenarios.scenario import (
+    PHYSICS_TIMESTEP,
+    ScenarioError,
+    load_scenario,
+    read_toml,
+)
+from scenarios.sensors import EstimationLoop, estimator_factory, load_estimator
 
 REGRESS_DIR = Path(__file__).resolve().parent.parent / "scenes" / "regress"
 DEFAULT_ESTIMATOR = "algorithms.tracking:ProbeTracker"
@@ -178,70 +193,56 @@ def write_suite(suite: Suite) -> None:
 
 
 # ------------------------------------------------------------------- running
-def load_estimator(spec: str) -> Callable[..., Any]:
-    """The factory named `module:callable` (imported here, only when named)."""
-    module, sep, attr = spec.partition(":")
-    if not sep or not module or not attr:
-        raise ValueError(f"--estimator {spec!r}: expected 'module:callable'")
-    try:
-        obj = importlib.import_module(module)
-    except ImportError as err:
-        raise ValueError(f"--estimator {spec!r}: cannot import {module!r} ({err})") from None
-    for part in attr.split("."):
-        obj = getattr(obj, part, None)
-        if obj is None:
-            raise ValueError(f"--estimator {spec!r}: {module!r} has no {attr!r}")
-    if not callable(obj):
-        raise ValueError(f"--estimator {spec!r} is not callable")
-    return obj
+def run_case(case: Case, factory: Callable[..., Any] | None = None, seed: int = 0
+             ) -> dict[str, float]:
+    """Run one case; returns its metrics (NaN where no frame qualifies).
 
-
-def run_case(case: Case, factory: Callable[..., Any], seed: int = 0) -> dict[str, float]:
-    """Run one case; returns its metrics (NaN where no frame qualifies)."""
-    import numpy as np
-
+    Args:
+        case: the case.
+        factory: an estimator factory that overrides the scenario's `[estimators]`; None:
+            the scenario's, or the default tracker when it names none.
+        seed: the twin's seed (textures) and the estimator's generator.
+    """
     from algorithms.metrics import pose_errors
-    from scenarios.policies import ContactSweep
     from scenarios.record import (
+        advance,
         episode_seeds,
         randomised_scenario,
         scenario_patient,
         scene_config,
+        sweep_policy,
     )
-    from scenarios.scenario import LeverMode
     from twin.render import LaparoscopeRenderer
     from twin.sim import Twin
 
     sc = load_scenario(case.scenario)
     patient = scenario_patient(sc.patient.seed)
-    sc, _ = randomised_scenario(sc, episode_seeds(sc, 0)["randomise"], patient)
+    seeds = episode_seeds(sc, 0)
+    sc, _ = randomised_scenario(sc, seeds["randomise"], patient)
     sc = dataclasses.replace(sc, scene=dataclasses.replace(sc.scene,
                                                            image_scale=case.image_scale))
     cfg = scene_config(sc)
     twin = Twin(patient=patient, config=cfg, seed=seed)
-    pr, lap = sc.probe, sc.laparoscope
-    policy = ContactSweep(twin, force_target=pr.force_target, period=pr.period,
-                          centre_xz=pr.centre_xz, radii_xz=pr.radii_xz)
-    intr = cfg.intrinsics
-    estimator = factory(intr.K, intr.dist, rng=np.random.default_rng(seed))
+    policy = sweep_policy(twin, sc)
+    if factory is None:
+        factory = estimator_factory(sc.estimators) or load_estimator(DEFAULT_ESTIMATOR)
+    loop = EstimationLoop(sc, cfg, seeds["sensors"], factory,
+                          estimator_rng=np.random.default_rng(seed))
     steps = round(1.0 / (case.frame_rate * cfg.timestep))
     n_frames = max(1, round(case.duration * case.frame_rate))
     errs, dofs = [], []
-    twin.set_laparoscope(lap.command(twin.time))
+    twin.set_laparoscope(sc.laparoscope.command(twin.time))
     with LaparoscopeRenderer(twin, show_shaft=sc.scene.show_shaft) as renderer:
         for _ in range(n_frames):
-            for _ in range(steps):
-                t = twin.time
-                twin.set_laparoscope(lap.command(t))
-                cmd = policy(t, twin.contact()[1], cfg.timestep)
-                if pr.lever_l2 is LeverMode.MOVED:
-                    cmd = dataclasses.replace(cmd, lever_l2=pr.lever_l2_amplitude * math.sin(
-                        2 * math.pi * t / pr.lever_l2_period))
-                twin.set_probe(cmd)
-                twin.step()
-            mask_head, mask_shaft, _ = renderer.render_masks_depth()
-            res = estimator.update(mask_head, mask_shaft if sc.scene.show_shaft else None,
-                                   twin.time)
+            advance(twin, policy, sc, steps)
+            if loop.needs_rgb:
+                frame = renderer.render()
+                rgb, mask_head, mask_shaft = (loop.sense_rgb(frame.rgb), frame.mask_head,
+                                              frame.mask_shaft)
+            else:
+                rgb = None
+                mask_head, mask_shaft, _ = renderer.render_masks_depth()
+            res = loop.update(twin, rgb, mask_head, mask_shaft)
             T_est = getattr(res, "T_cam_head", None)
             dof = int(getattr(res, "num_dof", 6)) if T_est is not None else 0
             dofs.append(dof)
@@ -297,9 +298,9 @@ def compare(case: Case, metrics: Mapping[str, float], tol: Tolerance) -> list[Ch
     return out
 
 
-def run_suite(suite: Suite, factory: Callable[..., Any], progress: bool = False
+def run_suite(suite: Suite, factory: Callable[..., Any] | None = None, progress: bool = False
               ) -> list[dict[str, float]]:
-    """Metrics of each case of `suite`, in order."""
+    """Metrics of each case of `suite`, in order (`factory`: as `run_case`)."""
     results = []
     for i, case in enumerate(suite.cases):
         if progress:
@@ -332,7 +333,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="a shipped suite name (scenes/regress/) or a suite .toml "
                              "(default: quick)")
     parser.add_argument("--estimator", default=None, metavar="MODULE:CALLABLE",
-                        help=f"estimator factory (default: {DEFAULT_ESTIMATOR}); see "
+                        help="estimator factory for every case (default: each case's "
+                             f"scenario [estimators], else {DEFAULT_ESTIMATOR}); see "
                              "docs/regress.md for the interface")
     parser.add_argument("--update", action="store_true",
                         help="rewrite the suite's baselines with this run's metrics")
@@ -343,12 +345,13 @@ def run(args: argparse.Namespace) -> int:
     """Exit 0 when every metric is within tolerance, 1 on a regression, 2 on bad input."""
     try:
         suite = load_suite(args.suite)
-        factory = load_estimator(args.estimator or DEFAULT_ESTIMATOR)
+        # None: each case's scenario says ([estimators]; the default tracker if none).
+        factory = load_estimator(args.estimator) if args.estimator else None
+        t0 = time.perf_counter()
+        results = run_suite(suite, factory, progress=not args.json)
     except (ScenarioError, ValueError) as e:
         print(f"lustwin regress: {e}", file=sys.stderr)
         return 2
-    t0 = time.perf_counter()
-    results = run_suite(suite, factory, progress=not args.json)
     wall = time.perf_counter() - t0
     if args.update:
         cases = tuple(dataclasses.replace(c, baseline=dict(m))

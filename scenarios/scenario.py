@@ -1,7 +1,8 @@
 """Scenario files: TOML data validated into frozen dataclasses (see docs/recording.md).
 
 A scenario says which patient and scene to build, how the probe and the
-laparoscope move, and what to record. Files are data: they are parsed with
+laparoscope move, what the estimators see (`[sensors]`), which estimators run
+(`[estimators]`) and what to record. Files are data: they are parsed with
 `tomllib` and checked key by key, never evaluated or unpickled. Every error
 names the bad key (`[section] key`) and the values it allows; unknown keys are
 refused, so a typo never falls back silently to a default.
@@ -10,6 +11,7 @@ refused, so a typo never falls back silently to a default.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -61,6 +63,38 @@ class Stream(Enum):
     ULTRASOUND = "ultrasound"  # B-mode, PNG
     LABELS = "labels"  # exact ultrasound labels and tumour mask, .npz
     GEOMETRY = "geometry"  # deformed liver and tumour vertices in cam, .npz
+
+
+class MaskSource(Enum):
+    """Where the head and shaft masks that the estimators see come from."""
+
+    GT = "gt"  # the renderer's exact masks
+    NOISY = "noisy"  # the exact masks with the boundary noise of thesis 3.4.1
+    SEGMENTATION = "segmentation"  # an ONNX network on the (noisy) laparoscope RGB
+
+
+class EstimatorStack(Enum):
+    """Which estimation stack runs on each frame."""
+
+    NONE = "none"
+    TRACKER = "tracker"  # algorithms.tracking.ProbeTracker with the [estimators] options
+    ENTRY_POINT = "entry_point"  # a user's `module:callable` factory (docs/regress.md)
+
+
+class SixthDof(Enum):
+    """Where the tracker takes the sixth DoF from."""
+
+    AUTO = "auto"  # LARLUS when the shaft is usable, else MSPDR (the tracker's default)
+    LARLUS = "larlus"  # the shaft only: 5 DoF when it is not usable (use_mspdr off)
+    MSPDR = "mspdr"  # the trajectory only: the shaft mask is withheld from the tracker
+
+
+class FilterKind(Enum):
+    """How the tracker filters its 6-DoF poses."""
+
+    UKF = "ukf"  # the quadruplet UKFs (the tracker's default)
+    ISAM2 = "isam2"  # the iSAM2 factor graph on MSPDR frames, the UKFs on LARLUS ones
+    NONE = "none"  # raw per-frame estimates
 
 
 class FrameFormat(Enum):
@@ -185,6 +219,53 @@ class RandomiseSpec:
 
 
 @dataclass(frozen=True, slots=True)
+class SensorSpec:
+    """What the estimators see (the recorded GT is always exact).
+
+    Attributes:
+        masks: where the head and shaft masks come from.
+        mask_noise_gain: NOISY only: multiplies every sd and the tip mean of the thesis
+            3.4.1 noise model (`algorithms.lup.noise.SegmentationNoise`); its pixel figures
+            are at 1920x1080 and scale with the image.
+        model: SEGMENTATION only: an ONNX model file (its .json beside it), None for the
+            shipped network.
+        rgb_noise_sigma: sd of Gaussian noise added to every RGB channel, grey levels, before
+            segmentation (also in the recorded `rgb` stream: the image as sensed).
+        joint_readings: pass the lever readings to the estimator (`update(..., levers=)`).
+        lever_noise_deg: sd of Gaussian noise on each lever reading, deg.
+    """
+
+    masks: MaskSource = MaskSource.GT
+    mask_noise_gain: float = 1.0
+    model: str | None = None
+    rgb_noise_sigma: float = 0.0
+    joint_readings: bool = False
+    lever_noise_deg: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorSpec:
+    """Which estimators run on each frame, and the tracker's settings.
+
+    Attributes:
+        stack: none, the tracker, or a user's entry point.
+        entry_point: ENTRY_POINT only: "module:callable", imported only when the scenario runs.
+        sixth_dof, filter: TRACKER only (see `SixthDof`, `FilterKind`).
+        tau: TRACKER only: overlay gate in mm^2 / deg^2; None: `TrackerOptions`' default.
+        mspdr_window, mspdr_min_poses: TRACKER only: MSPDR's N and the fewest poses before
+            it fits a plane; None: `MspdrOptions`' defaults.
+    """
+
+    stack: EstimatorStack = EstimatorStack.NONE
+    entry_point: str | None = None
+    sixth_dof: SixthDof = SixthDof.AUTO
+    filter: FilterKind = FilterKind.UKF
+    tau: float | None = None
+    mspdr_window: int | None = None
+    mspdr_min_poses: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class Scenario:
     """A validated scenario.
 
@@ -203,6 +284,8 @@ class Scenario:
     record: RecordSpec = field(default_factory=RecordSpec)
     seed: int = 0
     randomise: RandomiseSpec = field(default_factory=RandomiseSpec)
+    sensors: SensorSpec = field(default_factory=SensorSpec)
+    estimators: EstimatorSpec = field(default_factory=EstimatorSpec)
 
 
 # ----------------------------------------------------------------- validation
@@ -237,6 +320,13 @@ class _Section:
         bounds = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
         return self.take(key, default, lambda v: _number(v, lo, hi, lo_open),
                          f"a number in {bounds}{' ' + unit if unit else ''}")
+
+    def has(self, key: str) -> bool:
+        """Whether the table sets `key` (before it is taken)."""
+        return key in self._data
+
+    def error(self, key: str, message: str) -> ScenarioError:
+        return ScenarioError(f"{self._where} {key}: {message}")
 
     def done(self) -> None:
         if self._data:
@@ -348,14 +438,95 @@ def _frame_rate(v: Any) -> float:
     return f
 
 
+def _model_path(v: Any, base: Path | None) -> str | None:
+    if v == "shipped" or v is None:
+        return None
+    if not isinstance(v, str) or not v.endswith(".onnx"):
+        raise ValueError(repr(v))
+    p = Path(v).expanduser()
+    if not p.is_absolute() and base is not None:
+        p = base / p
+    return str(p)
+
+
+_ENTRY_POINT = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$")
+
+
+def _entry_point(v: Any) -> str:
+    if not isinstance(v, str) or not _ENTRY_POINT.match(v):
+        raise ValueError(repr(v))
+    return v
+
+
+def _sensors(data: Any, where: str, base: Path | None) -> SensorSpec:
+    se = _Section(data, where)
+    masks = se.enum("masks", MaskSource.GT)
+    for key, mode in (("mask_noise_gain", MaskSource.NOISY),
+                      ("model", MaskSource.SEGMENTATION)):
+        if se.has(key) and masks is not mode:
+            raise se.error(key, f"only with masks = {mode.value!r}, got masks = "
+                                f"{masks.value!r}")
+    spec = SensorSpec(
+        masks=masks,
+        mask_noise_gain=se.number("mask_noise_gain", 1.0, 0.0, 100.0),
+        model=se.take("model", None, lambda v: _model_path(v, base),
+                      "'shipped' or the path of an .onnx file (its .json beside it)"),
+        rgb_noise_sigma=se.number("rgb_noise_sigma", 0.0, 0.0, 100.0, unit="grey levels"),
+        joint_readings=se.take("joint_readings", False, _boolean, "true or false"),
+        lever_noise_deg=se.number("lever_noise_deg", 0.0, 0.0, 30.0, unit="deg"),
+    )
+    se.done()
+    if spec.lever_noise_deg > 0 and not spec.joint_readings:
+        raise se.error("lever_noise_deg", "only with joint_readings = true (no estimator "
+                                          "reads the levers otherwise)")
+    return spec
+
+
+# MspdrOptions().window (tests check it), so that scenario.py need not import algorithms.
+MSPDR_DEFAULT_WINDOW = 200
+_TRACKER_KEYS = ("sixth_dof", "filter", "tau", "mspdr_window", "mspdr_min_poses")
+
+
+def _estimators(data: Any, where: str) -> EstimatorSpec:
+    es = _Section(data, where)
+    stack = es.enum("stack", EstimatorStack.NONE)
+    for key in _TRACKER_KEYS:
+        if es.has(key) and stack is not EstimatorStack.TRACKER:
+            raise es.error(key, f"only with stack = 'tracker', got stack = {stack.value!r}")
+    if es.has("entry_point") != (stack is EstimatorStack.ENTRY_POINT):
+        raise es.error("entry_point", "required with stack = 'entry_point' and only then, "
+                                      f"got stack = {stack.value!r}")
+    spec = EstimatorSpec(
+        stack=stack,
+        entry_point=es.take("entry_point", None, _entry_point,
+                            "'module:callable' (a factory, docs/regress.md)"),
+        sixth_dof=es.enum("sixth_dof", SixthDof.AUTO),
+        filter=es.enum("filter", FilterKind.UKF),
+        tau=es.take("tau", None, lambda v: _number(v, 0.0, 1e6, lo_open=True),
+                    "a number in (0, 1e+06] mm^2 / deg^2"),
+        mspdr_window=es.take("mspdr_window", None, lambda v: _integer(v, 3),
+                             "an integer >= 3 (poses)"),
+        mspdr_min_poses=es.take("mspdr_min_poses", None, lambda v: _integer(v, 3),
+                                "an integer >= 3 (poses)"),
+    )
+    es.done()
+    window = spec.mspdr_window if spec.mspdr_window is not None else MSPDR_DEFAULT_WINDOW
+    if spec.mspdr_min_poses is not None and spec.mspdr_min_poses > window:
+        raise es.error("mspdr_min_poses", f"must be at most mspdr_window ({window}), got "
+                                          f"{spec.mspdr_min_poses}")
+    return spec
+
+
 def scenario_from_dict(data: Mapping[str, Any], name: str | None = None,
-                       source: str = "scenario") -> Scenario:
+                       source: str = "scenario", base: Path | None = None) -> Scenario:
     """Validate a scenario mapping (the parsed TOML).
 
     Args:
         data: the mapping.
         name: the name when `data` has none (a file's stem).
         source: what to call the data in error messages (a file path).
+        base: the folder that relative file paths (`[sensors] model`) are relative to
+            (the scenario file's); None: the working directory.
 
     Raises:
         ScenarioError: naming the bad key and the values it allows.
@@ -447,9 +618,16 @@ def scenario_from_dict(data: Mapping[str, Any], name: str | None = None,
     sd = _Section(top.take("seed", {}, _table, "a table"), f"{source}: [seed]")
     seed = sd.take("root", 0, _integer, "an integer >= 0")
     sd.done()
+    sensors = _sensors(top.take("sensors", {}, _table, "a table"), f"{source}: [sensors]",
+                       base)
+    estimators = _estimators(top.take("estimators", {}, _table, "a table"),
+                             f"{source}: [estimators]")
     top.done()
+    if sensors.joint_readings and estimators.stack is EstimatorStack.TRACKER:
+        raise ScenarioError(f"{source}: [sensors] joint_readings: the tracker takes no joint "
+                            "readings; only with [estimators] stack = 'entry_point'")
     return Scenario(sname, desc, patient, scene, probe, laparoscope, record, seed,
-                    randomise)
+                    randomise, sensors, estimators)
 
 
 def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
@@ -482,7 +660,27 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
         "randomise": {k: (list(v) if isinstance(v, tuple) else v)
                       for k in RandomiseSpec.__slots__
                       if (v := getattr(scenario.randomise, k)) is not None},
-    }
+    } | _optional_sections(scenario)
+
+
+def _optional_sections(scenario: Scenario) -> dict[str, Any]:
+    """[sensors] and [estimators], each only when it differs from the defaults, and in it
+    only the keys that differ: a scenario without them gives the same data as before they
+    existed (so older datasets' manifests still match)."""
+    out: dict[str, Any] = {}
+    for key, spec, default in (("sensors", scenario.sensors, SensorSpec()),
+                               ("estimators", scenario.estimators, EstimatorSpec())):
+        table = {k: (v.value if isinstance(v, Enum) else v)
+                 for k in type(spec).__slots__
+                 if (v := getattr(spec, k)) != getattr(default, k)}
+        if table:
+            out[key] = table
+    return out
+
+
+def uses_sensors_or_estimators(scenario: Scenario) -> bool:
+    """Whether the scenario sets [sensors] or [estimators] away from their defaults."""
+    return bool(_optional_sections(scenario))
 
 
 def shipped_scenarios() -> list[str]:
@@ -509,7 +707,8 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
         else:
             raise ScenarioError(f"no scenario file {str(path_or_name)!r}; shipped scenarios: "
                                 f"{', '.join(shipped_scenarios())}")
-    return scenario_from_dict(read_toml(path), name=path.stem, source=str(path))
+    return scenario_from_dict(read_toml(path), name=path.stem, source=str(path),
+                              base=path.resolve().parent)
 
 
 def read_toml(path: Path) -> dict:

@@ -12,10 +12,14 @@ import pytest
 from scenarios.cli import main
 from scenarios.record import episode_seeds, load_dataset, load_episode, record
 from scenarios.scenario import (
+    EstimatorSpec,
+    EstimatorStack,
     FrameFormat,
+    MaskSource,
     RandomiseSpec,
     RecordSpec,
     ScenarioError,
+    SensorSpec,
     Stream,
     load_scenario,
     scenario_from_dict,
@@ -39,11 +43,18 @@ def _same_episode(a, b) -> None:
         np.testing.assert_array_equal(ga["T_cam_head"], gb["T_cam_head"])
     np.testing.assert_array_equal(a.bmode, b.bmode)
     np.testing.assert_array_equal(a.mask_head, b.mask_head)
+    assert (a.estimates is None) == (b.estimates is None)
+    for ea, eb in zip(a.estimates or [], b.estimates or [], strict=True):
+        assert ea["num_dof"] == eb["num_dof"] and ea["method"] == eb["method"]
+        np.testing.assert_array_equal(ea["T_cam_head"], eb["T_cam_head"])
 
 
 @pytest.mark.slow  # two spawned processes each import and build the twin (~20 s)
 def test_two_processes_record_what_one_records(tmp_path):
-    sc = _tiny()
+    # With noisy masks and the tracker: the sensors' noise and the estimates are the
+    # episode's, whichever process records it.
+    sc = dataclasses.replace(_tiny(), sensors=SensorSpec(masks=MaskSource.NOISY),
+                             estimators=EstimatorSpec(stack=EstimatorStack.TRACKER))
     record(sc, 2, tmp_path / "one", progress=False, workers=1)
     record(sc, 2, tmp_path / "two", progress=False, workers=2)
     for i in range(2):
@@ -51,6 +62,7 @@ def test_two_processes_record_what_one_records(tmp_path):
                       load_episode(tmp_path / "two" / f"episode_{i:04d}"))
     m = json.loads((tmp_path / "two" / "manifest.json").read_text())
     assert [e["index"] for e in m["episodes"]] == [0, 1]
+    assert load_episode(tmp_path / "two" / "episode_0001").estimates is not None
     assert not list((tmp_path / "two").glob(".episode_*"))
 
 

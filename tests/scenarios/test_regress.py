@@ -14,10 +14,10 @@ from scenarios.regress import (
     Case,
     Tolerance,
     compare,
-    load_estimator,
     load_suite,
 )
 from scenarios.scenario import ScenarioError
+from scenarios.sensors import load_estimator
 
 # A user's estimator module, as a file on their path: the default tracker with its tip
 # pushed 5 mm along the camera's viewing axis (a depth bias a regression must catch).
@@ -99,11 +99,23 @@ def test_compare_applies_the_tolerances_one_way():
 
 
 def test_shipped_suites_validate_and_carry_baselines():
-    suite = load_suite("quick")
-    assert len(suite.cases) >= 3
-    for case in suite.cases:
-        assert set(case.baseline) == set(METRICS), case.scenario
-        assert case.duration * case.frame_rate <= 50  # quick: a few seconds each
+    from scenarios.regress import REGRESS_DIR
+
+    assert len(load_suite("quick").cases) >= 4
+    names = sorted(p.stem for p in REGRESS_DIR.glob("*.toml"))
+    assert {"quick", "segmented"} <= set(names)
+    for name in names:
+        for case in load_suite(name).cases:
+            assert set(case.baseline) == set(METRICS), (name, case.scenario)
+            assert case.duration * case.frame_rate <= 50  # a few seconds each
+
+
+def test_the_quick_suite_has_a_case_on_non_default_sensors():
+    from scenarios.scenario import MaskSource, load_scenario
+
+    sensors = [load_scenario(c.scenario).sensors for c in load_suite("quick").cases]
+    assert any(s.masks is not MaskSource.GT for s in sensors)
+    assert sensors[0].masks is MaskSource.GT  # the first cases' baselines: exact masks
 
 
 @pytest.mark.parametrize(("text", "needle"), [
@@ -131,6 +143,7 @@ def test_estimators_are_imported_only_when_named_and_errors_are_clear(capsys):
 
 
 @pytest.mark.slow
-def test_the_stored_quick_suite_passes():
-    assert main(["regress", "quick"]) == 0
-    assert np.isfinite(load_suite("quick").cases[0].baseline["in_plane_depth_mm"])
+@pytest.mark.parametrize("name", ["quick", "segmented"])
+def test_the_stored_suites_pass(name):
+    assert main(["regress", name]) == 0
+    assert np.isfinite(load_suite(name).cases[0].baseline["in_plane_depth_mm"])
