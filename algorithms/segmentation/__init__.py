@@ -8,19 +8,26 @@ and docs/segmentation.md). Inference goes through onnxruntime only.
 from algorithms.segmentation.model import (
     CLASSES,
     DEFAULT_MODEL,
+    DEFAULT_REFINE_MODEL,
+    HeadContour,
     ModelDescription,
     ModelError,
     ProbeMasks,
     Segmenter,
     segment,
 )
+from algorithms.segmentation.pose import head_pose, shaft_hint
 
 __all__ = [
     "CLASSES",
     "DEFAULT_MODEL",
+    "DEFAULT_REFINE_MODEL",
+    "HeadContour",
     "ModelDescription",
     "ModelError",
     "ProbeMasks",
     "Segmenter",
+    "head_pose",
     "segment",
+    "shaft_hint",
 ]

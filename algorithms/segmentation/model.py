@@ -11,7 +11,10 @@ shape (1, C, H, W) float32 class logits, and `NAME.json`:
      "classes": ["background", "head", "shaft"]}       (any order, these three names)
 
 An image of any size is resized to W x H, and the logits are upsampled back bilinearly
-before the per-pixel decision, so mask edges fall between the network's pixels.
+before the per-pixel decision, so mask edges fall between the network's pixels. A second,
+head-refinement network (`algorithms.segmentation.refine`, on by default) then segments a
+head-aligned crop of the full-resolution image: its sub-pixel outline is
+`ProbeMasks.head_contour` and replaces the head mask inside the crop.
 """
 
 from __future__ import annotations
@@ -29,10 +32,31 @@ MODEL_VERSION = 1
 CLASSES = ("background", "head", "shaft")
 # The shipped model: scenes/ sits beside algorithms/ in the source tree and when installed.
 DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "scenes" / "models" / "probe_seg.onnx"
+DEFAULT_REFINE_MODEL = DEFAULT_MODEL.with_name("probe_head_refine.onnx")
 
 
 class ModelError(ValueError):
     """A segmentation model that cannot be used; the message names the file and the fault."""
+
+
+@dataclass(frozen=True, slots=True)
+class HeadContour:
+    """Sub-pixel outline of the probe head (the refinement pass).
+
+    Attributes:
+        points: (N, 2) ordered outline points, distorted image pixels (u, v).
+        on_border: (N,) True where the outline is truncation (image border, the edge of the
+            refinement crop), not the head's silhouette.
+    """
+
+    points: np.ndarray
+    on_border: np.ndarray
+
+    def __post_init__(self) -> None:
+        if self.points.ndim != 2 or self.points.shape[1] != 2:
+            raise ValueError(f"points must be (N, 2), got {self.points.shape}")
+        if self.on_border.shape != (self.points.shape[0],):
+            raise ValueError("on_border must be (N,)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,11 +67,14 @@ class ProbeMasks:
         head: (H, W) bool probe-head pixels.
         shaft: (H, W) bool probe-shaft pixels (disjoint from `head`).
         labels: (H, W) uint8, 0 background, 1 head, 2 shaft.
+        head_contour: the refined sub-pixel head outline, or None (no refinement pass, or
+            it found no single head).
     """
 
     head: np.ndarray
     shaft: np.ndarray
     labels: np.ndarray
+    head_contour: HeadContour | None = None
 
     @property
     def background(self) -> np.ndarray:
@@ -110,25 +137,21 @@ def read_description(json_path: Path) -> ModelDescription:
                             d.get("training", {}))
 
 
-class Segmenter:
-    """Runs an ONNX probe-segmentation model with onnxruntime on the CPU.
+class OnnxSegModel:
+    """An ONNX segmentation network and its JSON description, run by onnxruntime on the CPU.
 
     Args:
-        model_path: the .onnx file (its .json must sit beside it); the shipped model if None.
+        path: the .onnx file (its .json must sit beside it).
         threads: onnxruntime intra-op threads.
-        single_head: keep only the largest connected blob of head pixels (a probe has one
-            head; LUP refuses a mask of several blobs), the rest becomes background.
 
     Raises:
         ModelError: missing, corrupt or mismatched model or description (names the file).
     """
 
-    def __init__(self, model_path: str | Path | None = None, threads: int = 1,
-                 single_head: bool = True) -> None:
+    def __init__(self, path: str | Path, threads: int = 1) -> None:
         import onnxruntime as ort
 
-        self.single_head = bool(single_head)
-        path = Path(model_path) if model_path is not None else DEFAULT_MODEL
+        path = Path(path)
         self.path = path
         if not path.is_file():
             raise ModelError(f"{path}: segmentation model not found")
@@ -179,6 +202,45 @@ class Segmenter:
             raise ModelError(f"{self.path}: output shape {y.shape}, expected "
                              f"{(1, n, desc.height, desc.width)}")
 
+    def run(self, small: np.ndarray) -> np.ndarray:
+        """(3, h, w) float32 logits of background, head, shaft of an (h, w, 3) uint8 RGB image
+        already at the network's input size."""
+        d = self.description
+        x = (small.astype(np.float32) - self._mean) * self._inv_std
+        x = np.ascontiguousarray(x.transpose(2, 0, 1)[None])
+        return self._session.run(None, {d.input_name: x})[0][0][self._idx]
+
+
+class Segmenter:
+    """Runs an ONNX probe-segmentation model with onnxruntime on the CPU.
+
+    Args:
+        model_path: the .onnx file (its .json must sit beside it); the shipped model if None.
+        threads: onnxruntime intra-op threads.
+        single_head: keep only the largest connected blob of head pixels (a probe has one
+            head; LUP refuses a mask of several blobs), the rest becomes background.
+        refine_model: the head-refinement network (`algorithms.segmentation.refine`), run on
+            a head-aligned crop of the full image to give `ProbeMasks.head_contour`; the
+            shipped one by default, None to skip the second pass.
+
+    Raises:
+        ModelError: missing, corrupt or mismatched model or description (names the file).
+    """
+
+    def __init__(self, model_path: str | Path | None = None, threads: int = 1,
+                 single_head: bool = True,
+                 refine_model: str | Path | None = DEFAULT_REFINE_MODEL) -> None:
+        self.single_head = bool(single_head)
+        self._net = OnnxSegModel(model_path if model_path is not None else DEFAULT_MODEL,
+                                 threads)
+        self.path = self._net.path
+        self.description = self._net.description
+        self.refiner = None
+        if refine_model is not None:
+            from algorithms.segmentation.refine import HeadRefiner
+
+            self.refiner = HeadRefiner(refine_model, threads)
+
     def logits(self, image: np.ndarray) -> np.ndarray:
         """(3, h, w) float32 logits of background, head, shaft at the network's size.
 
@@ -189,11 +251,7 @@ class Segmenter:
         if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
             raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {img.shape} {img.dtype}")
         d = self.description
-        small = _resize_to(img, d.width, d.height)
-        x = (small.astype(np.float32) - self._mean) * self._inv_std
-        x = np.ascontiguousarray(x.transpose(2, 0, 1)[None])
-        y = self._session.run(None, {d.input_name: x})[0][0]
-        return y[self._idx]
+        return self._net.run(_resize_to(img, d.width, d.height))
 
     def segment(self, image: np.ndarray) -> ProbeMasks:
         """Head, shaft and background masks of an (H, W, 3) uint8 RGB image, at its size."""
@@ -213,7 +271,32 @@ class Segmenter:
                 win_head = _largest_blob(win_head)
             win_shaft = (up[..., 1] > 0) & ~win_head
             labels[y0:y1, x0:x1] = win_head + 2 * win_shaft.astype(np.uint8)
-        return ProbeMasks(labels == 1, labels == 2, labels)
+        contour = None
+        if self.refiner is not None and box is not None:
+            contour, footprint = self.refiner.refine(image, labels == 1)
+            if contour is not None:
+                # The refined head replaces the first pass's inside the crop (work on the
+                # crop's bounding window only).
+                x0 = max(0, int(np.floor(footprint[:, 0].min())))
+                y0 = max(0, int(np.floor(footprint[:, 1].min())))
+                x1 = min(w, int(np.ceil(footprint[:, 0].max())) + 1)
+                y1 = min(h, int(np.ceil(footprint[:, 1].max())) + 1)
+                if x1 > x0 and y1 > y0:
+                    o = np.array([x0, y0], np.float64)
+                    head = _fill(contour.points - o, (y1 - y0, x1 - x0))
+                    inside = _fill(footprint - o, (y1 - y0, x1 - x0))
+                    win = labels[y0:y1, x0:x1]
+                    win[(win == 1) & inside & ~head] = 0
+                    win[head & inside] = 1
+        return ProbeMasks(labels == 1, labels == 2, labels, contour)
+
+
+def _fill(polygon: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool pixels whose centres lie inside a sub-pixel (N, 2) polygon (u, v)."""
+    out = np.zeros(shape, np.uint8)
+    cv2.fillPoly(out, [np.round(polygon * 16).astype(np.int32)], 1, lineType=cv2.LINE_8,
+                 shift=4)
+    return out.view(bool)
 
 
 def _largest_blob(mask: np.ndarray) -> np.ndarray:
@@ -274,12 +357,14 @@ def _cached(path: str, threads: int) -> Segmenter:
 
 def segment(image: np.ndarray, model: str | Path | None = None, threads: int = 1
             ) -> ProbeMasks:
-    """Segment the probe in an (H, W, 3) uint8 RGB image with the shipped or a given model.
+    """Segment the probe in an (H, W, 3) uint8 RGB image with the shipped or a given model,
+    then refine the head with the shipped head-refinement model.
 
-    The model is loaded once per (path, threads) and kept.
+    The models are loaded once per (path, threads) and kept.
 
     Returns:
-        ProbeMasks with (H, W) bool `head`, `shaft`, `background` and uint8 `labels`.
+        ProbeMasks with (H, W) bool `head`, `shaft`, `background`, uint8 `labels` and the
+        sub-pixel `head_contour` (None when the refinement finds no single head).
     """
     path = str(Path(model).resolve()) if model is not None else str(DEFAULT_MODEL)
     return _cached(path, int(threads)).segment(image)

@@ -7,7 +7,10 @@ head and shaft IoU over the set (and the per-frame head IoU), a confusion summar
 true class, columns: predicted, fractions of the true class's pixels), segmentation and
 end-to-end (image -> masks -> LUP pose) frames per second on one pinned core and with two
 threads unpinned, and the LUP pose errors (algorithms.metrics, thesis Sec. 2.4.1) on
-predicted masks beside those on the exact GT masks.
+the segmentation beside those on the exact GT masks. The segmentation's pose is the default
+image -> pose path (`algorithms.segmentation.head_pose`: LUP on the sub-pixel head outline
+of the refinement pass, the head mask where that gives none); the errors of LUP on the
+first pass's head mask alone are reported beside them (`..._first_pass_mask`).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import numpy as np
 
 from algorithms.lup import estimate_pose
 from algorithms.metrics import pose_errors
-from algorithms.segmentation import CLASSES, Segmenter
+from algorithms.segmentation import CLASSES, Segmenter, head_pose
 from scenarios.bench import machine_info, one_core
 
 HELD_OUT_PATIENTS = (-1, 1001, 1002)
@@ -69,11 +72,14 @@ def _shaft_hint(mask_shaft: np.ndarray) -> np.ndarray | None:
     return np.array([xs.mean(), ys.mean()]) if len(xs) >= 20 else None
 
 
-def evaluate(seg: Segmenter, frames: list[dict]) -> dict:
-    """IoU, confusion and LUP errors of `seg` on rendered frames (no timing)."""
+def evaluate(seg: Segmenter, frames: list[dict], first_pass: Segmenter | None = None) -> dict:
+    """IoU, confusion and LUP errors of `seg` on rendered frames (no timing); with
+    `first_pass` (a Segmenter without refinement), also LUP's errors on its head masks."""
     conf = np.zeros((3, 3), np.int64)
     per_frame_head = []
-    tips_gt, axes_gt, gt_res, pred_res = [], [], [], []
+    tips_gt, axes_gt, gt_res, pred_res, first_res = [], [], [], [], []
+    conf1 = np.zeros((3, 3), np.int64)
+    refined = 0
     for f in frames:
         m = seg.segment(f["rgb"])
         gt = f["mask_head"].astype(np.int64) + 2 * (f["mask_shaft"] & ~f["mask_head"])
@@ -86,30 +92,37 @@ def evaluate(seg: Segmenter, frames: list[dict]) -> dict:
         g = np.random.default_rng(0)
         gt_res.append(estimate_pose(f["mask_head"], f["K"], f["dist"], RADIUS, rng=g,
                                     back_hint_px=_shaft_hint(f["mask_shaft"])))
-        g = np.random.default_rng(0)
-        pred_res.append(estimate_pose(m.head, f["K"], f["dist"], RADIUS, rng=g,
-                                      back_hint_px=_shaft_hint(m.shaft)))
+        pred_res.append(head_pose(m, f["K"], f["dist"], RADIUS, rng=np.random.default_rng(0)))
+        refined += m.head_contour is not None
+        if first_pass is not None:
+            m1 = first_pass.segment(f["rgb"])
+            conf1 += np.bincount(3 * gt.ravel() + m1.labels.ravel(),
+                                 minlength=9).reshape(3, 3)
+            first_res.append(estimate_pose(m1.head, f["K"], f["dist"], RADIUS,
+                                           rng=np.random.default_rng(0),
+                                           back_hint_px=_shaft_hint(m1.shaft)))
     iou = {c: float(conf[k, k] / max(conf[k].sum() + conf[:, k].sum() - conf[k, k], 1))
            for k, c in enumerate(CLASSES)}
     rows = conf / np.maximum(conf.sum(1, keepdims=True), 1)
     tips_gt, axes_gt = np.array(tips_gt), np.array(axes_gt)
-    both = np.array([a.ok and b.ok for a, b in zip(gt_res, pred_res, strict=True)])
-
-    def errs(res: list) -> dict:
+    def errs(res: list, both: np.ndarray) -> dict:
         tip = np.array([r.tip for r in res])[both]
         axis = np.array([r.axis for r in res])[both]
         return pose_errors(tip, axis, tips_gt[both], axes_gt[both]).summary_mm_deg()
 
-    e_gt, e_pred = errs(gt_res), errs(pred_res)
-    ratio = {k: round(e_pred[k]["mae"] / e_gt[k]["mae"], 2)
-             if e_gt[k]["mae"] > 0 and np.isfinite(e_pred[k]["mae"]) else None
-             for k in e_gt if k != "self_rot_deg"}
+    def ratios(e_pred: dict, e_gt: dict) -> dict:
+        return {k: round(e_pred[k]["mae"] / e_gt[k]["mae"], 2)
+                if e_gt[k]["mae"] > 0 and np.isfinite(e_pred[k]["mae"]) else None
+                for k in e_gt if k != "self_rot_deg"}
+
     def rounded(e: dict) -> dict:
         return {k: {s: round(v, 3) if np.isfinite(v) else None for s, v in d.items()}
                 for k, d in e.items()}
 
+    both = np.array([a.ok and b.ok for a, b in zip(gt_res, pred_res, strict=True)])
+    e_gt, e_pred = errs(gt_res, both), errs(pred_res, both)
     r4, g4 = rounded(e_pred), rounded(e_gt)
-    return {
+    out = {
         "frames": len(frames),
         "head_iou": round(iou["head"], 4), "shaft_iou": round(iou["shaft"], 4),
         "background_iou": round(iou["background"], 4),
@@ -121,8 +134,39 @@ def evaluate(seg: Segmenter, frames: list[dict]) -> dict:
         "lup_ok_predicted_masks": int(sum(r.ok for r in pred_res)),
         "lup_compared": int(both.sum()),
         "lup_errors_gt_masks": g4, "lup_errors_predicted_masks": r4,
-        "lup_mae_ratio_predicted_over_gt": ratio,
+        "lup_mae_ratio_predicted_over_gt": ratios(e_pred, e_gt),
+        "frames_with_refined_outline": int(refined),
     }
+    if first_res:
+        both1 = np.array([a.ok and b.ok for a, b in zip(gt_res, first_res, strict=True)])
+        e_gt1, e_first = errs(gt_res, both1), errs(first_res, both1)
+        # The two comparisons above cover different frames; all three on the same ones.
+        all3 = both & both1
+        e_gt3, e_pred3, e_first3 = (errs(r, all3) for r in (gt_res, pred_res, first_res))
+
+        def median_depth_mm(res: list) -> float:
+            tip = np.array([r.tip for r in res])[all3]
+            axis = np.array([r.axis for r in res])[all3]
+            e = pose_errors(tip, axis, tips_gt[all3], axes_gt[all3]).in_plane_depth
+            return round(float(np.median(np.abs(e)) * 1e3), 3)
+
+        out.update({
+            "first_pass_head_iou": round(float(conf1[1, 1] / max(
+                conf1[1].sum() + conf1[:, 1].sum() - conf1[1, 1], 1)), 4),
+            "lup_ok_first_pass_mask": int(sum(r.ok for r in first_res)),
+            "lup_compared_first_pass_mask": int(both1.sum()),
+            "lup_errors_first_pass_mask": rounded(e_first),
+            "lup_errors_gt_masks_first_pass_frames": rounded(e_gt1),
+            "lup_mae_ratio_first_pass_mask_over_gt": ratios(e_first, e_gt1),
+            "lup_compared_all_three": int(all3.sum()),
+            "lup_mae_ratio_predicted_over_gt_all_three": ratios(e_pred3, e_gt3),
+            "lup_mae_ratio_first_pass_mask_over_gt_all_three": ratios(e_first3, e_gt3),
+            "lup_median_abs_depth_mm_all_three": {"gt_masks": median_depth_mm(gt_res),
+                                                  "predicted": median_depth_mm(pred_res),
+                                                  "first_pass_mask": median_depth_mm(
+                                                      first_res)},
+        })
+    return out
 
 
 def bench_seg(quick: bool = False, model: str | None = None) -> dict:
@@ -143,7 +187,8 @@ def bench_seg(quick: bool = False, model: str | None = None) -> dict:
     out: dict = {"model": str(seg1.path), "held_out_patients": list(patients),
                  "held_out_seed": HELD_OUT_SEED, "image_wh": list(frames[0]["rgb"].shape[1::-1]),
                  "network_input_wh": [seg1.description.width, seg1.description.height]}
-    out.update(evaluate(seg1, frames))
+    out["refine_model"] = str(seg1.refiner.path) if seg1.refiner is not None else None
+    out.update(evaluate(seg1, frames, Segmenter(model, threads=1, refine_model=None)))
     k = min(len(frames), 20)
 
     def seg_only(s: Segmenter) -> Callable[[int], object]:
@@ -152,9 +197,7 @@ def bench_seg(quick: bool = False, model: str | None = None) -> dict:
     def end_to_end(s: Segmenter) -> Callable[[int], object]:
         def fn(i: int) -> object:
             f = frames[i % k]
-            m = s.segment(f["rgb"])
-            return estimate_pose(m.head, f["K"], f["dist"], RADIUS,
-                                 back_hint_px=_shaft_hint(m.shaft))
+            return head_pose(s.segment(f["rgb"]), f["K"], f["dist"], RADIUS)
         return fn
 
     with one_core() as pinned:

@@ -45,6 +45,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-global-context", action="store_true",
                    help="leave out the image-level context branch (scenarios.seg.model)")
     p.add_argument("--val-frames", type=int, default=200, help="validation frames used")
+    p.add_argument("--head-crops", action="store_true",
+                   help="the data are head-aligned crops (python -m scenarios.seg.crops): "
+                        "train the head-refinement network (rotations up to 8 deg, no "
+                        "circular zoom-out; the crop geometry goes into the model's JSON)")
 
 
 def resize_labels(labels: np.ndarray, wh: tuple[int, int]) -> np.ndarray:
@@ -160,6 +164,12 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     best, best_state, step, history = -1.0, None, 0, []
     aug = AugmentOptions()
+    crop_meta = None
+    if args.head_crops:
+        aug = AugmentOptions(max_rotate_deg=8.0, p_zoom_out=0.0, p_crop=0.2)
+        opts = load_manifest(roots[0]).get("options", {})
+        crop_meta = {"target_width_px": float(opts.get("target_width_px", 32.0)),
+                     "margin_px": float(opts.get("margin_px", 10.0))}
 
     def validate() -> list[float]:
         model.eval()
@@ -215,6 +225,8 @@ def run(args: argparse.Namespace) -> int:
             "threads": args.threads, "minutes": round(minutes, 1), "widths": list(WIDTHS),
             "global_context": not args.no_global_context,
             "best_val_head_iou": round(best, 4), "history": history}
+    if crop_meta is not None:
+        meta["crop"] = crop_meta
     out = Path(args.out)
     export_onnx(model, out, wh, meta)
     print(f"wrote {out} and {out.with_suffix('.json')}: best validation head IoU {best:.3f}, "

@@ -13,10 +13,17 @@ from algorithms.metrics import silhouette_iou
 from algorithms.segmentation import DEFAULT_MODEL, ModelError, Segmenter, segment
 from algorithms.segmentation.model import _probe_box, _upsample_window
 
-# Stated bound: mean head IoU of the shipped model on 4 fresh 960x540 twin frames. The shipped
-# model reaches 0.93 over the 180 held-out frames of `lustwin bench seg` (0.90 on these four,
-# the worst 0.84; docs/segmentation.md); this guards against regressions.
+# Stated bound: mean head IoU of the shipped models (first pass and head refinement) on 4 fresh
+# 960x540 twin frames. They reach 0.967 over the 180 held-out frames of `lustwin bench seg`
+# (the first pass alone 0.933; docs/segmentation.md); this guards against regressions.
 HEAD_IOU_BOUND = 0.8
+# Stated bounds for the refinement pass on 8 fresh frames (root seed 92): the median |depth
+# error| of LUP on its outline at most half that on the first pass's thresholded mask, and at
+# most 2 mm (measured: 1.0 vs 4.2 mm over the 6 frames where both give a pose; on the 180
+# held-out frames of `lustwin bench seg` the median is 0.9 vs 3.0 mm).
+N_DEPTH_FRAMES = 8
+DEPTH_GAIN = 0.5
+DEPTH_BOUND_M = 2e-3
 
 
 @pytest.fixture()
@@ -129,3 +136,80 @@ def test_shipped_model_segments_a_fresh_twin_frame() -> None:
     assert np.mean(ious) >= HEAD_IOU_BOUND, ious
     # Where head and shaft are told apart, the edges are right to about a pixel.
     assert max(ious) > 0.9, ious
+
+
+def test_head_crop_maps_points_both_ways_and_warps_exactly() -> None:
+    from algorithms.segmentation.crop import head_crop, warp_labels, warp_to_crop
+
+    H, W = 540, 960
+    yy, xx = np.mgrid[0:H, 0:W]
+    ang = 0.5
+    a = (xx - 400) * np.cos(ang) + (yy - 300) * np.sin(ang)
+    b = -(xx - 400) * np.sin(ang) + (yy - 300) * np.cos(ang)
+    mask = (a / 120) ** 2 + (b / 30) ** 2 <= 1
+    crop = head_crop(mask, (224, 80), target_width_px=32.0)
+    assert crop is not None and 0.5 < crop.scale < 0.6  # the 61 px wide blob -> ~32 px
+    p = np.array([[400.0, 300.0], [500.0, 250.0]])
+    np.testing.assert_allclose(crop.to_image(crop.to_crop(p)), p, atol=1e-9)
+    # The blob's centre lands at the crop centre, its axis along the crop's x.
+    np.testing.assert_allclose(crop.to_crop(p[:1]), [[111.5, 39.5]], atol=1.0)
+    # A linear ramp is warped exactly (area averaging and bilinear rotation keep it linear).
+    ramp = (0.37 * xx + 1.1 * yy).astype(np.float32)
+    out = warp_to_crop(ramp, crop)
+    q = np.stack(np.meshgrid(np.arange(224), np.arange(80)), -1).reshape(-1, 2)
+    want = crop.to_image(q) @ np.array([0.37, 1.1])
+    np.testing.assert_allclose(out.reshape(-1), want, atol=0.2)
+    lab = warp_labels(mask.astype(np.uint8), crop)
+    assert lab.shape == (80, 224)
+    # The warped blob is ~120/30 * 2 * scale across: about 32 x 131 crop pixels.
+    ys, xs = np.nonzero(lab == 1)
+    assert abs((xs.max() - xs.min() + 1) - 240 * crop.scale) < 2
+    assert abs((ys.max() - ys.min() + 1) - 60 * crop.scale) < 2
+    assert head_crop(np.zeros((H, W), bool)) is None
+
+
+def _fresh_frames(n: int, seed: int) -> list[dict]:
+    from scenarios.seg.generate import Appearance, sample_frame
+    from twin.camera import CameraIntrinsics
+    from twin.config import SceneConfig
+    from twin.render import LaparoscopeRenderer
+    from twin.sim import Twin
+
+    twin = Twin(config=SceneConfig(intrinsics=CameraIntrinsics.laparoscope(0.5)), seed=seed)
+    rng = np.random.default_rng(seed)
+    look = Appearance(twin)
+    with LaparoscopeRenderer(twin) as rend:
+        return [sample_frame(look, rend, rng, min_head_px=400) for _ in range(n)]
+
+
+def test_refined_outline_beats_the_thresholded_mask_for_lup_depth() -> None:
+    """LUP's depth error on fresh 960x540 frames of the default patient (never in training),
+    on the refinement pass's sub-pixel outline vs on the first pass's thresholded head mask."""
+    from algorithms.lup import estimate_pose
+    from algorithms.metrics import pose_errors
+    from algorithms.segmentation import head_pose, shaft_hint
+
+    seg, first_pass = Segmenter(), Segmenter(refine_model=None)
+    plain, refined, iou_plain, iou_refined = [], [], [], []
+    for f in _fresh_frames(N_DEPTH_FRAMES, 92):
+        m, m1 = seg.segment(f["rgb"]), first_pass.segment(f["rgb"])
+        assert m.head_contour is not None and m1.head_contour is None
+        iou_plain.append(silhouette_iou(m1.head, f["mask_head"]))
+        iou_refined.append(silhouette_iou(m.head, f["mask_head"]))
+        T = f["T_cam_head"]
+        a = estimate_pose(m1.head, f["K"], f["dist"], 0.005, rng=np.random.default_rng(0),
+                          back_hint_px=shaft_hint(m1.shaft))
+        b = head_pose(m, f["K"], f["dist"], 0.005, rng=np.random.default_rng(0))
+        if a.ok and b.ok:
+            plain.append(abs(pose_errors(a.tip, a.axis, T[:3, 3], T[:3, 2]).in_plane_depth))
+            refined.append(abs(pose_errors(b.tip, b.axis, T[:3, 3], T[:3, 2]).in_plane_depth))
+    assert len(plain) >= N_DEPTH_FRAMES - 3
+    assert np.median(refined) <= DEPTH_GAIN * np.median(plain), (refined, plain)
+    assert np.median(refined) <= DEPTH_BOUND_M, refined
+    # The refined outline, filled, is the head mask inside the crop: a better one.
+    assert np.mean(iou_refined) >= np.mean(iou_plain) + 0.02, (iou_refined, iou_plain)
+
+
+def test_missing_refinement_model_names_the_file(tmp_path) -> None:
+    with pytest.raises(ModelError, match="nope.onnx"):
+        Segmenter(refine_model=tmp_path / "nope.onnx")
