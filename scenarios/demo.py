@@ -36,6 +36,7 @@ from algorithms.ar import (  # noqa: E402
 )
 from algorithms.metrics import pose_errors  # noqa: E402
 from algorithms.registration.metrics import true_tre_mm  # noqa: E402
+from algorithms.registration.refine import theta_of  # noqa: E402
 from algorithms.tracking import ProbeTracker, TrackedPose  # noqa: E402
 from scenarios.policies import ContactSweep  # noqa: E402
 from scenarios.studies.registration import NOISE, register_case  # noqa: E402
@@ -76,8 +77,11 @@ def _register(twin: Twin, frame, us: UltrasoundFrame, seed: int, full: bool) -> 
         out.update(reason=reg.reason, show_ar=False,
                    tumour_cam=reg.model.tumour(reg.base.pose))
     else:
+        th = theta_of(case.gt_T_cam_head, res.xi)
         out.update(tre_mm=true_tre_mm(res.tumour_cam, case.gt_tumour_vertices),
-                   show_ar=bool(res.show_ar), flags=list(res.flags), tumour_cam=res.tumour_cam)
+                   show_ar=bool(res.show_ar), flags=list(res.flags), tumour_cam=res.tumour_cam,
+                   theta_err_deg=float(np.degrees(abs(np.angle(np.exp(1j * (res.theta - th)))))),
+                   e_mm=1e3 * res.e, e_err_mm=1e3 * abs(res.e - case.gt_e))
     return out
 
 
@@ -289,7 +293,9 @@ def _registration_line(r: dict | None) -> str:
         return head + f"; the refinement did not run ({r['reason']})."
     flags = f", flags: {', '.join(r['flags'])}" if r["flags"] else ""
     return (head + f"; after the refinement {r['tre_mm']['centroid_mm']:.2f} mm and "
-            f"{r['tre_mm']['surface_mm']:.2f} mm{flags}. The registered tumour is drawn in "
+            f"{r['tre_mm']['surface_mm']:.2f} mm{flags}; probe self-rotation theta "
+            f"{r['theta_err_deg']:.1f} deg off, ultrasound extrinsic e = {r['e_mm']:.2f} mm "
+            f"({r['e_err_mm']:.2f} mm off). The registered tumour is drawn in "
             f"{'green' if r['show_ar'] else 'red (AR should not be shown)'} from then on.")
 
 

@@ -191,6 +191,7 @@ class RegistrationCase:
         gt_liver_vertices: (V, 3) deformed liver surface. gt_tumour_vertices: (M, 3) the imaged
         (intraoperative, possibly evolved) tumour. gt_T_cam_head: (4, 4). gt_e: the extrinsic.
         gt_landmarks: {"falciform", "ridge"}: (L, 3) deformed landmark polylines.
+    us_image_size: (n_u, n_v) px of the ultrasound image (its field of view).
     """
 
     liver_vertices: np.ndarray
@@ -220,6 +221,7 @@ class RegistrationCase:
     gt_T_cam_head: np.ndarray
     gt_e: float
     gt_landmarks: dict[str, np.ndarray]
+    us_image_size: tuple[int, int] = (256, 384)
 
 
 def tumour_profile(mask: np.ndarray) -> np.ndarray:
@@ -249,7 +251,8 @@ def registration_case(twin: Twin, frame: LaparoscopeFrame, us: UltrasoundFrame, 
         frame: the laparoscope frame (its head mask is the probe observation).
         us: the ultrasound frame (its tumour mask gives the tumour profile).
         tumour: index of the tumour in the US image (the preop model registration uses).
-        geometry: the US geometry `us` was made with (its `extrinsic_e` is the GT e).
+        geometry: the US geometry `us` was made with (its `extrinsic_e` is the GT e; the
+            case's `T_head_us0` is the nominal one, e = 0).
         noise: annotation noise (none by default). rng: for the noise (default seed 0).
     """
     noise = noise or AnnotationNoise()
@@ -289,5 +292,5 @@ def registration_case(twin: Twin, frame: LaparoscopeFrame, us: UltrasoundFrame, 
         gt_liver_vertices=liver_cam,
         gt_tumour_vertices=apply_T(T_cam_world, twin.tumours_world()[tumour]),
         gt_T_cam_head=twin.T_cam_head(), gt_e=float(g.extrinsic_e),
-        gt_landmarks=marks_cam,
+        gt_landmarks=marks_cam, us_image_size=(g.n_u, g.n_v),
     )

@@ -82,8 +82,14 @@ class RefineOptions:
         max_rounds: refinement rounds at most. gn_iterations: LM iterations per round.
         de_maxiter, de_popsize, seed: differential evolution (scipy) settings.
         xi_bounds: half-widths of the DE box about the current xi: angles (rad), position (m).
-        theta_bound: half-width about the current theta, rad. e_bounds: (lo, hi) m.
+        theta_bound: half-width about the current theta, rad. e_bounds: (lo, hi) m, narrowed
+            to the shifts that keep the image's aperture on the head (`e_range`).
         mismatch_mm: C7 above it after refinement flags the tumour profile as unmatched.
+        mismatch_size, mismatch_min_depth: so does a depth extent of the US profile that
+            differs from the registered section's by more than this factor (0.2: +-20 %,
+            the size change thesis 5.4.3 (iv) calls significant), tested when the profile
+            spans at least mismatch_min_depth (m) in depth. C7 is centred and compares only
+            what the image shows, so a grown tumour cut by the image border passes C7.
         lup_tilts_deg, lup_tilt_step_deg, lup_c3_tol_px: the LUP branch choice (line 2.5,
             see `_lup_branch`): head tilts searched (+-, step), and how close to the best C3 a
             branch's C3 must be to compete on contact; lup_tilts_deg = 0 keeps the LUP pose.
@@ -92,6 +98,12 @@ class RefineOptions:
             flag 'probe_unreliable'.
         contact_gap: the probe-liver distance at contact, m (the twin's 0.5 mm contact margin):
             the branch choice aims at it and C5's gap counts only beyond it.
+        indent_tol: how deep the probe may press into the model's surface, m: C4's solver
+            residual is the penetration beyond it. A LUS probe is pressed onto the liver to
+            couple; the 200-node model cannot make that local dent, and pushing its surface
+            out of the probe moves the tissue around it, tumour included (docs).
+        max_penetration: a probe (after line 2.5) deeper than this in the base model ends the
+            registration with the base result, flag 'probe_unreliable', m.
         de_prior_sigma: (axis angles rad, tip m, theta rad, e m): the DE adds
             sum((x - x_init) / sigma)^2 to C7 + lambda3 C3 (a Gaussian prior about the pose
             of lines 2-4; None: the thesis objective).
@@ -120,8 +132,14 @@ class RefineOptions:
     lup_c3_tol_px: float = 0.05
     contact_gap: float = 0.0005
     max_c3_px: float = 2.0
+    indent_tol: float = 0.005
+    mismatch_size: float = 0.2
+    mismatch_min_depth: float = 0.005
+    converge_c8_mm: float | None = 1.0
+    max_penetration: float = 0.010
     de_prior_sigma: tuple[float, float, float, float] | None = (np.radians(1.0), 0.0005,
-                                                                np.radians(2.5), 0.001)
+                                                                np.radians(2.5), 0.003)
+    de_lambda8: float = 3.0
     base: BaseOptions = field(default_factory=BaseOptions)
 
 
@@ -139,6 +157,9 @@ class RefineResult:
         tumour_cam: (M, 3) the deformed tumour (for full-tumour AR).
         rounds: per refinement round, the thesis cost of each term (C1-C8).
         base_pose: D after line 1. init_xi: xi after line 2. seconds: wall time.
+        depth_ratio: depth extent of the US profile over that of the registered tumour's
+            section (both within the field of view) after refinement; None when not
+            measured (no tumour, or a profile under `RefineOptions.mismatch_min_depth`).
     """
 
     ok: bool
@@ -154,6 +175,7 @@ class RefineResult:
     init_xi: FloatArray | None = None
     seconds: float = 0.0
     history: SolveHistory | None = None
+    depth_ratio: float | None = None
 
     @property
     def show_ar(self) -> bool:
@@ -194,6 +216,26 @@ class _Problem:
         sl = terms.slice_tumour(tumour, self.tfaces, T, fov=self.fov)
         return 1e3 * terms.c7_profile_shape(self.profile, sl)
 
+    def c78_mm(self, tumour: FloatArray, xi: FloatArray, theta: float, e: float
+               ) -> tuple[float, float]:
+        """(C7, C8) in mm for one pose of the US plane."""
+        T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
+        sl = terms.slice_tumour(tumour, self.tfaces, T, fov=self.fov)
+        return (1e3 * terms.c7_profile_shape(self.profile, sl),
+                1e3 * terms.c8_profile_position(self.profile, sl))
+
+    def depth_ratio(self, tumour: FloatArray, xi: FloatArray, theta: float, e: float
+                    ) -> float | None:
+        """Depth extent (along v, which the image's lateral borders do not cut) of the US
+        profile over that of the model tumour's section; None if either is too small."""
+        T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
+        sl = terms.slice_tumour(tumour, self.tfaces, T, fov=self.fov)
+        dp = float(np.ptp(self.profile[:, 1]))
+        if len(sl.points) < 2 or dp < self.o.mismatch_min_depth:
+            return None
+        ds = float(np.ptp(sl.points[:, 1]))
+        return dp / ds if ds > 0 else None
+
     def costs(self, pose: Pose, xi: FloatArray, theta: float, e: float) -> dict[str, float]:
         m = self.model
         V = m.surface(pose)
@@ -223,8 +265,10 @@ class _Problem:
         def fn(pose: Pose, jac: bool = True) -> list[Block]:
             V = m.surface(pose)
             q = query_surface(P, V, self.faces)
-            inside = q.signed < 0
-            r4 = np.where(inside, -q.signed, 0.0)
+            # C4 in its least-squares form: the penetration beyond the indentation the
+            # probe may make (see RefineOptions.indent_tol).
+            inside = q.signed < -o.indent_tol
+            r4 = np.where(inside, -q.signed - o.indent_tol, 0.0)
             # C5 in its least-squares form: the gap between the probe and the liver (the
             # nearest sample's outside distance) beyond the contact margin, zero in contact
             # (see docs/registration.md).
@@ -306,6 +350,14 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
                                 time.perf_counter() - t0, hist)
         if o.lup_tilts_deg > 0:
             xi = _lup_branch(prob, pose, xi, o)
+        theta = _best_theta(prob, pose, xi)
+        if not -_contact_mm(prob, pose, xi, theta) <= 1e3 * o.max_penetration:
+            # The probe lies deeper in the base model than any indentation: the probe pose
+            # (or the base model under it) is wrong, and the contact terms cannot say which.
+            return RefineResult(True, "", [*flags, "probe_unreliable"], pose, xi, theta, 0.0,
+                                model.tumour(pose), [prob.costs(pose, xi, theta, 0.0)],
+                                base.pose, np.asarray(xi0, dtype=np.float64).copy(),
+                                time.perf_counter() - t0, hist)
         # Line 3: probe-liver contact (D; xi stays as C3 and line 2.5 pinned it).
         theta = _best_theta(prob, pose, xi)
         fn = prob.combined(fn2, prob.contact_blocks(xi, theta, 0.0, with_tumour=False))
@@ -326,16 +378,42 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
                                              max_iter=o.gn_iterations, history=hist)
             rounds.append(prob.costs(pose, xi, theta, e))
             # Line 10: convergence on the control-node displacements.
-            if 1e3 * np.linalg.norm(pose.U - U_prev) < o.tau_mm:
+            settled = (not prob.has_tumour or o.converge_c8_mm is None
+                       or rounds[-1]["C8"] <= o.converge_c8_mm)
+            if 1e3 * np.linalg.norm(pose.U - U_prev) < o.tau_mm and settled:
                 converged = True
                 break
     if not converged and o.max_rounds > 0:
         flags.append("not_converged")
-    if prob.has_tumour and rounds[-1].get("C7", 0.0) > o.mismatch_mm:
+    ratio = prob.depth_ratio(model.tumour(pose), xi, theta, e) if prob.has_tumour else None
+    if prob.has_tumour and tumour_mismatch(rounds[-1].get("C7", 0.0), ratio, o):
         flags.append("tumour_mismatch")
     return RefineResult(True, "", flags, pose, xi, float(theta), float(e), model.tumour(pose),
                         rounds, base.pose, np.asarray(xi0, dtype=np.float64).copy(),
-                        time.perf_counter() - t0, hist)
+                        time.perf_counter() - t0, hist, ratio)
+
+
+def e_range(probe: ProbeModel, fov: FloatArray | None, bounds: tuple[float, float]
+            ) -> tuple[float, float]:
+    """The extrinsics e (m) in `bounds` for which the image's aperture lies on the head's
+    cylinder: us_start + e >= 0 and us_start + e + width <= head_length (width = fov[0]).
+    A wider shift would put transducer elements beyond the tip or the articulation."""
+    lo, hi = bounds
+    if fov is None:
+        return lo, hi
+    lo = max(lo, -probe.us_start)
+    hi = min(hi, probe.head_length - probe.us_start - float(fov[0]))
+    return (lo, hi) if lo <= hi else (0.0, 0.0)
+
+
+def tumour_mismatch(c7_mm: float, depth_ratio: float | None, o: RefineOptions) -> bool:
+    """Thesis 5.4.4: the preop tumour does not match the US profile (AR should not be
+    shown) when C7 (mm) stays above o.mismatch_mm or the depth extents differ by more than
+    the factor o.mismatch_size (`_Problem.depth_ratio`; None: not measured)."""
+    if c7_mm > o.mismatch_mm:
+        return True
+    return bool(depth_ratio is not None
+                and abs(np.log(depth_ratio)) > np.log1p(o.mismatch_size))
 
 
 def _contact_mm(prob: _Problem, pose: Pose, xi: FloatArray, theta: float) -> float:
@@ -406,11 +484,15 @@ def _best_theta(prob: _Problem, pose: Pose, xi: FloatArray) -> float:
 
 def _de_step(prob: _Problem, pose: Pose, xi: FloatArray, theta: float, e: float,
              o: RefineOptions, seed: int) -> tuple[FloatArray, float, float]:
-    """Line 7: (xi, theta, e) = argmin C7 (mm) + lambda3 C3 (mean px) by differential evolution."""
+    """Line 7: (xi, theta, e) = argmin C7 (mm) + lambda3 C3 (mean px) + de_lambda8 C8 (mm)
+    + the prior about the current pose, by differential evolution (e within `e_range`)."""
     tum = prob.model.tumour(pose)
     da, dt = o.xi_bounds
-    lo = np.concatenate([xi - [da, da, dt, dt, dt], [theta - o.theta_bound, o.e_bounds[0]]])
-    hi = np.concatenate([xi + [da, da, dt, dt, dt], [theta + o.theta_bound, o.e_bounds[1]]])
+    e_lo, e_hi = e_range(prob.probe, prob.fov, o.e_bounds)
+    e_hi = max(e_hi, e_lo + 1e-9)  # the DE needs a box of non-zero width
+    lo = np.concatenate([xi - [da, da, dt, dt, dt], [theta - o.theta_bound, e_lo]])
+    hi = np.concatenate([xi + [da, da, dt, dt, dt], [theta + o.theta_bound, e_hi]])
+    e = float(np.clip(e, e_lo, e_hi))
 
     x0 = np.concatenate([xi, [theta, e]])
     if o.de_prior_sigma is None:
@@ -423,7 +505,8 @@ def _de_step(prob: _Problem, pose: Pose, xi: FloatArray, theta: float, e: float,
         c3 = prob.c3_mean_px(x[:5])
         if not np.isfinite(c3):
             return 1e9
-        return prob.c7_mm(tum, x[:5], x[5], x[6]) + o.lambda3 * c3 + float(w @ (x - x0) ** 2)
+        c7, c8 = prob.c78_mm(tum, x[:5], x[5], x[6])
+        return c7 + o.lambda3 * c3 + o.de_lambda8 * c8 + float(w @ (x - x0) ** 2)
 
     res = differential_evolution(f, list(zip(lo, hi, strict=True)), x0=x0, maxiter=o.de_maxiter,
                                  popsize=o.de_popsize, seed=seed, polish=False, tol=1e-6)

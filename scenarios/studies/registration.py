@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -49,7 +49,8 @@ LAPAROSCOPE = LaparoscopeCommand(insertion=0.07)  # the whole anterior liver in 
 @dataclass(frozen=True)
 class CaseSpec:
     """One study case: patient seed (None: the default), deformation strength, tumour
-    scale (evolution), and the initial placement error (mm, deg) of the base method."""
+    scale (evolution), the initial placement error (mm, deg) of the base method, and the
+    true ultrasound extrinsic e (mm; the registration starts from the nominal e = 0)."""
 
     name: str
     patient_seed: int | None = None
@@ -57,19 +58,32 @@ class CaseSpec:
     tumour_scale: float = 1.0
     init_error_mm: float = 0.0
     init_error_deg: float = 0.0
+    us_e_mm: float = 0.0
 
     @property
     def evolution(self) -> bool:
         return self.tumour_scale != 1.0
 
 
+# The true extrinsics are calibration errors of a few mm (thesis e MAE 1.2 mm), both signs;
+# the nominal e = 0 is 2 mm off on average, so an e error below 1 mm must be estimated.
 CASES = (
-    CaseSpec("p0_pneumo"),
-    CaseSpec("p0_strong", strength=2.0),
-    CaseSpec("p0_far_off", init_error_mm=8.0, init_error_deg=6.0),
-    CaseSpec("p1_pneumo", patient_seed=1, strength=1.5),
-    CaseSpec("p0_evolution", tumour_scale=1.4),
+    CaseSpec("p0_pneumo", us_e_mm=2.0),
+    CaseSpec("p0_strong", strength=2.0, us_e_mm=-1.0),
+    CaseSpec("p0_far_off", init_error_mm=8.0, init_error_deg=6.0, us_e_mm=3.0),
+    CaseSpec("p1_pneumo", patient_seed=1, strength=1.5, us_e_mm=1.5),
+    CaseSpec("p0_evolution", tumour_scale=1.4, us_e_mm=2.5),
 )
+# The study's ultrasound image: 24 mm of the 28 mm transducer at the default pixel pitch,
+# so that the aperture can shift by e in [-1, +5] mm and stay on the 30 mm head
+# (`UltrasoundGeometry.check_probe`); the default 28 mm image allows only |e| <= 1 mm.
+US_WIDTH = 0.024
+US_N_U = 220
+
+
+def us_geometry(e: float = 0.0) -> UltrasoundGeometry:
+    """The study's ultrasound geometry with the true extrinsic `e` (m)."""
+    return UltrasoundGeometry(width=US_WIDTH, n_u=US_N_U, extrinsic_e=e)
 QUICK = ("p0_pneumo", "p0_far_off")
 
 
@@ -88,7 +102,8 @@ def make_case(spec: CaseSpec, seed: int, max_steps: int = 900
     target = int(np.argmax([t.centroid()[1] for t in twin.tumours_intraop]))
     c = twin.tumours_intraop[target].centroid()
     policy = ContactSweep(twin, centre_xz=(float(c[0]), float(c[2])), radii_xz=(0.006, 0.004))
-    probe = UltrasoundProbe(twin, seed=seed)
+    geometry = us_geometry(1e-3 * spec.us_e_mm)
+    probe = UltrasoundProbe(twin, geometry, seed=seed)
     for i in range(max_steps):
         twin.set_probe(policy(twin.time, twin.contact()[1], cfg.timestep))
         twin.step()
@@ -97,18 +112,22 @@ def make_case(spec: CaseSpec, seed: int, max_steps: int = 900
             if us.coupled and (us.tumour_ids == target).sum() > 400:
                 break
     us = probe.frame()
+    ids, counts = np.unique(us.tumour_ids[us.tumour_ids >= 0], return_counts=True)
+    if (us.tumour_ids == target).sum() <= 400 and len(ids):
+        # The sweep did not bring the target into the image (p1: the probe rides onto the
+        # other tumour): register the tumour the ultrasound shows most.
+        target = int(ids[np.argmax(counts)])
     with LaparoscopeRenderer(twin) as r:
         frame = r.render()
     rng = np.random.default_rng(np.random.SeedSequence([seed, len(spec.name)]))
-    return registration_case(twin, frame, us, target, noise=NOISE, rng=rng), frame.rgb
+    return registration_case(twin, frame, us, target, geometry, noise=NOISE, rng=rng), frame.rgb
 
 
 def us_observation(case: RegistrationCase) -> UltrasoundObservation:
-    """The registration's ultrasound input of a case made by `make_case` (whose probe images
-    with the default `UltrasoundGeometry`, so that is the image size)."""
-    g = UltrasoundGeometry()
+    """The registration's ultrasound input of a case: its tumour profile, scales, nominal
+    extrinsic and image size (`case.us_image_size`)."""
     return UltrasoundObservation(case.us_profile_px, case.us_scale, case.T_head_us0,
-                                 image_size=(g.n_u, g.n_v))
+                                 image_size=case.us_image_size)
 
 
 def _perturbed(T: np.ndarray, spec: CaseSpec, rng: np.random.Generator) -> np.ndarray:
@@ -163,9 +182,11 @@ class Registration:
 
 
 def register_case(case: RegistrationCase, T0: np.ndarray, seed: int,
-                  full: bool = True) -> Registration:
+                  full: bool = True, options: RefineOptions | None = None) -> Registration:
     """Register `case` from the initial placement `T0` (camera <- preop): the base method,
-    then (when LUP and the base succeed) lines 1-4, then, if `full`, Algorithm 5."""
+    then (when LUP and the base succeed) lines 1-4, then, if `full`, Algorithm 5
+    (`options`: its settings, default `RefineOptions(seed=seed)`; lines 1-4 use the same
+    with max_rounds = 0)."""
     pre = PreopModel(case.liver_vertices, case.liver_faces, case.tet_nodes, case.tets,
                      case.tumour_vertices, case.tumour_faces, case.landmarks)
     model = DeformableModel(pre)
@@ -174,15 +195,14 @@ def register_case(case: RegistrationCase, T0: np.ndarray, seed: int,
     probe = ProbeModel(case.probe_radius, case.head_length, case.transducer_length,
                        case.us_start)
     lup = estimate_pose(case.mask_head, case.K, case.dist, radius=case.probe_radius)
-    o = RefineOptions(seed=seed)
+    o = options or RefineOptions(seed=seed)
     reg = Registration(model, ann, us, lup, reg_prp_to_lap(model, ann, case.K, T0, o.base))
     if not lup.ok or not reg.base.ok:
         return reg
     keep = np.isin(lup.labels, ["line+", "line-", "cap"])
     args = (model, ann, case.K, T0, lup.contour[keep], xi_from_lup(lup.tip, lup.axis), us,
             probe)
-    reg.contact = register(*args, options=RefineOptions(max_rounds=0, seed=seed),
-                           base=reg.base)
+    reg.contact = register(*args, options=replace(o, max_rounds=0), base=reg.base)
     if full:
         reg.full = register(*args, options=o, base=reg.base)
     return reg
@@ -199,7 +219,8 @@ def run_case(spec: CaseSpec, seed: int, out: Path) -> dict:
     reg = register_case(case, T0, seed)
     model, ann, us, base = reg.model, reg.ann, reg.us, reg.base
     row: dict = {"case": spec.name, "evolution": spec.evolution, "lup_ok": reg.lup.ok,
-                 "us_tumour": bool(len(case.us_profile_px)), "case_seconds": t_case}
+                 "us_tumour": bool(len(case.us_profile_px)), "case_seconds": t_case,
+                 "gt_e_mm": 1e3 * case.gt_e}
     row["base"] = {**_scores(case, model, None, base.pose, ann, us), "ok": base.ok,
                    "seconds": base.seconds}
     if reg.full is None:
@@ -227,6 +248,10 @@ def _pct(a: float, b: float) -> str:
     return f"{100.0 * (b - a) / a:+.0f}%" if a > 0 else "n/a"
 
 
+_SHORT = {"probe_unreliable": "probe", "tumour_mismatch": "mismatch",
+          "not_converged": "not_conv", "no_us_tumour": "no_tumour"}
+
+
 def format_table(rows: list[dict]) -> str:
     """Rows as thesis Table 5.1: base true TRE (centroid, mm), then % change per variant."""
     ok = [r for r in rows if "all" in r]
@@ -250,9 +275,15 @@ def format_table(rows: list[dict]) -> str:
     lines.append("theta (deg)".ljust(12) + th + f"{mean('all', 'theta_err_deg'):10.1f}")
     lines.append("e (mm)".ljust(12) + "".join(f"{r['all']['e_err_mm']:14.2f}" for r in ok)
                  + f"{mean('all', 'e_err_mm'):10.2f}")
-    lines.append("time (s)".ljust(12) + "".join(f"{r['seconds']:14.1f}" for r in ok))
+    if all("gt_e_mm" in r for r in ok):
+        lines.append("true e (mm)".ljust(12) + "".join(f"{r['gt_e_mm']:14.2f}" for r in ok))
+    lines.append("flags".ljust(12) + "".join(
+        (",".join(_SHORT.get(f, f) for f in r["all"].get("flags", [])) or "-")[:13].rjust(14)
+        for r in ok))
+    lines.append("time (s)".ljust(12)
+                 + "".join(f"{r['all'].get('seconds', r['seconds']):14.1f}" for r in ok))
     lines.append("* mean over the cases without tumour evolution and with the tumour in the US "
-                 "image; TRE = true centroid distance")
+                 "image; TRE = true centroid distance; time = one full registration (Algorithm 5)")
     return "\n".join(lines)
 
 
@@ -281,6 +312,12 @@ def study_registration(out: Path, quick: bool = False, seed: int = 0) -> dict:
                 mean[f"{key}_{f}"] = float(np.mean(v))
     if good:
         mean["seconds"] = float(np.mean([r["seconds"] for r in good]))
+        mean["nominal_e_err_mm"] = float(np.mean([abs(r["gt_e_mm"]) for r in good]))
+        # theta and e of the cases whose probe pose was used (not flagged probe_unreliable)
+        used = [r for r in good if "probe_unreliable" not in r["all"].get("flags", [])]
+        for f in ("theta_err_deg", "e_err_mm"):
+            if used:
+                mean[f"all_{f}_probe_used"] = float(np.mean([r["all"][f] for r in used]))
     table = format_table(rows)
     result = {"cases": rows, "mean": mean, "table": table, "seed": seed, "quick": quick}
     (out / "registration_study.json").write_text(json.dumps(result, indent=2, default=float))

@@ -118,3 +118,93 @@ def test_a_probe_pose_that_does_not_fit_its_contour_is_not_used(setup) -> None:
     assert res.ok and "probe_unreliable" in res.flags
     assert res.rounds[0]["C3"] > FAST.max_c3_px
     np.testing.assert_array_equal(res.pose.U, res.base_pose.U)
+
+
+def _us_problem(setup, e_true: float, scale: float = 1.0, options: RefineOptions | None = None):
+    """A probe whose US plane cuts the model tumour 10 mm deep; the US profile is the section
+    of the (optionally scaled) tumour by the plane placed with the true extrinsic e_true."""
+    from algorithms.registration import terms
+
+    model, ann, _, _ = setup
+    pose = model.rest_pose(T_NOMINAL)
+    tum = model.tumour(pose)
+    c = tum.mean(0)
+    axis = np.array([1.0, 0.0, 0.0])
+    R = head_pose(xi_from_axis(np.zeros(3), axis), 0.0)[:3, :3]
+    # the head's x (transducer, depth) and z (axis) span the US plane, which passes through c
+    tip = c - R @ np.array([0.005 + 0.010, 0.0, -0.012])
+    xi = xi_from_axis(tip, axis)
+    big = c + scale * (tum - c)
+    sl = terms.slice_tumour(big, model.preop.tumour_faces, terms.T_cam_us(xi, 0.0, e_true,
+                                                                           T_HEAD_US0))
+    scale_px = np.array([1e-4, 1e-4])
+    us = UltrasoundObservation(sl.points / scale_px, scale_px, T_HEAD_US0)
+    contour = silhouette_contour(tip, axis, 0.005, 0.030, K).outline
+    prob = _Problem(model, ann, K, contour, us, ProbeModel(), options or RefineOptions())
+    return prob, pose, xi
+
+
+def test_c8_in_the_differential_evolution_recovers_the_extrinsic(setup) -> None:
+    from algorithms.registration.refine import _de_step
+
+    o = RefineOptions(de_maxiter=15)
+    prob, pose, xi = _us_problem(setup, 0.002, options=o)
+    _, _, e = _de_step(prob, pose, xi, 0.0, 0.0, o, seed=0)
+    assert abs(e - 0.002) < 5e-4
+    # The thesis objective (C7 + lambda3 C3) does not see e: C7 is centred in the plane.
+    o7 = RefineOptions(de_maxiter=15, de_lambda8=0.0)
+    _, _, e7 = _de_step(prob, pose, xi, 0.0, 0.0, o7, seed=0)
+    assert abs(e7 - 0.002) > 1e-3
+
+
+def test_a_grown_tumour_is_flagged_by_its_depth_extent(setup) -> None:
+    from algorithms.registration.refine import tumour_mismatch
+
+    o = RefineOptions()
+    for scale, flagged in ((1.0, False), (1.4, True)):
+        prob, pose, xi = _us_problem(setup, 0.0, scale)
+        ratio = prob.depth_ratio(prob.model.tumour(pose), xi, 0.0, 0.0)
+        assert ratio == pytest.approx(scale, rel=0.1)
+        # the size test alone (C7 below its threshold, as for a tumour the border cuts)
+        assert bool(tumour_mismatch(0.0, ratio, o)) == flagged
+    assert not tumour_mismatch(0.5, None, o) and tumour_mismatch(2.0, None, o)
+
+
+def test_c4_tolerates_an_indentation_up_to_indent_tol(setup) -> None:
+    model, ann, xi, contour = setup
+    pose = model.rest_pose(T_NOMINAL)
+    us = UltrasoundObservation(np.zeros((0, 2)), np.array([1e-4, 1e-4]), T_HEAD_US0)
+    deeper = xi.copy()
+    deeper[4] += 0.004  # the probe, 1 mm above the liver, now 3 mm into it
+    for tol, pushed in ((0.0, True), (0.005, False)):
+        prob = _Problem(model, ann, K, contour, us, ProbeModel(), RefineOptions(indent_tol=tol))
+        theta = _best_theta(prob, pose, deeper)
+        assert -4.0 < _contact_mm(prob, pose, deeper, theta) < -2.0
+        r4 = prob.contact_blocks(deeper, theta, 0.0, False)(pose, False)[0].r
+        assert bool(r4.max() > 1e-4) == pushed  # m
+
+
+def test_a_probe_deep_in_the_base_model_is_not_used(setup) -> None:
+    model, ann, xi, contour = setup
+    us = UltrasoundObservation(np.zeros((0, 2)), np.array([1e-4, 1e-4]), T_HEAD_US0)
+    deep = xi.copy()
+    deep[4] += 0.015
+    o = RefineOptions(max_rounds=1, gn_iterations=3, lup_tilts_deg=0.0,
+                      base=BaseOptions(rigid_iterations=5, deform_iterations=3))
+    tip = deep[2:]
+    c = silhouette_contour(tip, head_pose(deep, 0.0)[:3, 2], 0.005, 0.030, K).outline
+    res = register(model, ann, K, T_NOMINAL, c, deep, us, ProbeModel(), o)
+    assert res.ok and "probe_unreliable" in res.flags
+    np.testing.assert_array_equal(res.pose.U, res.base_pose.U)
+
+
+def test_e_keeps_the_aperture_on_the_head() -> None:
+    from algorithms.registration.refine import e_range
+
+    probe = ProbeModel(radius=0.005, head_length=0.030, transducer_length=0.028, us_start=0.001)
+    # 28 mm image on the 30 mm head from 1 mm behind the tip: e in [-1, +1] mm
+    lo, hi = e_range(probe, np.array([0.028, 0.06]), (-0.005, 0.005))
+    assert lo == pytest.approx(-0.001) and hi == pytest.approx(0.001)
+    lo, hi = e_range(probe, np.array([0.024, 0.06]), (-0.005, 0.005))
+    assert lo == pytest.approx(-0.001) and hi == pytest.approx(0.005)
+    assert e_range(probe, None, (-0.005, 0.005)) == (-0.005, 0.005)

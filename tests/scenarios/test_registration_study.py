@@ -59,6 +59,20 @@ def test_ultrasound_input_carries_the_image_field_of_view() -> None:
 
     g = UltrasoundGeometry()
     case = SimpleNamespace(us_profile_px=np.zeros((0, 2)), us_scale=g.scale,
-                           T_head_us0=np.eye(4))
+                           T_head_us0=np.eye(4), us_image_size=(g.n_u, g.n_v))
     us = us_observation(case)
     np.testing.assert_allclose(us.fov, [g.width, g.depth])
+
+
+def test_cases_have_a_true_extrinsic_the_nominal_does_not_meet() -> None:
+    from scenarios.studies.registration import us_geometry
+    from twin.config import ProbeGeometry
+
+    used = [c for c in CASES if not c.evolution]
+    # e = 0 (the registration's start) would miss the 1 mm target on its own.
+    assert np.mean([abs(c.us_e_mm) for c in used]) > 1.5
+    assert any(c.us_e_mm < 0 for c in CASES) and any(c.us_e_mm > 0 for c in CASES)
+    for c in CASES:
+        g = us_geometry(1e-3 * c.us_e_mm)
+        g.check_probe(ProbeGeometry())  # the shifted aperture stays on the head
+        assert g.extrinsic_e == pytest.approx(1e-3 * c.us_e_mm)

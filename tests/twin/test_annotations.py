@@ -17,6 +17,7 @@ from twin.annotations import (
     tumour_profile,
     visible_polyline,
 )
+from twin.ultrasound.geometry import UltrasoundGeometry
 from twin.ultrasound.probe import UltrasoundProbe
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
@@ -113,6 +114,14 @@ def test_registration_case_from_the_twin(twin, renderer) -> None:
     T = case.T_cam_preop_nominal
     nominal = case.liver_vertices @ T[:3, :3].T + T[:3, 3]
     assert np.linalg.norm(nominal - case.gt_liver_vertices, axis=1).mean() < 2e-3
+    # A true extrinsic e: the case keeps the nominal us -> head (e = 0) and gives e as GT.
+    g = UltrasoundGeometry(width=0.024, n_u=220, extrinsic_e=0.002)
+    shifted = registration_case(twin, frame, UltrasoundProbe(twin, g).frame(), 0, g)
+    assert shifted.gt_e == 0.002 and case.gt_e == 0.0
+    assert shifted.us_image_size == (220, 384) and case.us_image_size == (256, 384)
+    np.testing.assert_allclose(shifted.T_head_us0, case.T_head_us0)
+    np.testing.assert_allclose(UltrasoundProbe(twin, g).T_head_us[:3, 3]
+                               - shifted.T_head_us0[:3, 3], [0.0, 0.0, -0.002])
     noisy = registration_case(twin, frame, us, 0, noise=AnnotationNoise(2.0, 0.2),
                               rng=np.random.default_rng(1))
     assert sum(map(len, noisy.silhouette)) < sum(map(len, case.silhouette))
