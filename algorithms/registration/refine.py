@@ -211,11 +211,6 @@ class _Problem:
         return terms.c3_probe_reprojection(xi, self.contour, self.K, self.probe.radius,
                                            self.probe.head_length) / n
 
-    def c7_mm(self, tumour: FloatArray, xi: FloatArray, theta: float, e: float) -> float:
-        T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
-        sl = terms.slice_tumour(tumour, self.tfaces, T, fov=self.fov)
-        return 1e3 * terms.c7_profile_shape(self.profile, sl)
-
     def c78_mm(self, tumour: FloatArray, xi: FloatArray, theta: float, e: float
                ) -> tuple[float, float]:
         """(C7, C8) in mm for one pose of the US plane."""
@@ -359,7 +354,6 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
                                 base.pose, np.asarray(xi0, dtype=np.float64).copy(),
                                 time.perf_counter() - t0, hist)
         # Line 3: probe-liver contact (D; xi stays as C3 and line 2.5 pinned it).
-        theta = _best_theta(prob, pose, xi)
         fn = prob.combined(fn2, prob.contact_blocks(xi, theta, 0.0, with_tumour=False))
         pose, hist = levenberg_marquardt(model, pose, fn, w1=w1, free=o.gn_free,
                                          max_iter=o.gn_iterations, history=hist)
