@@ -16,17 +16,30 @@ from algorithms.segmentation.model import (
     Segmenter,
     segment,
 )
-from algorithms.segmentation.pose import head_pose, shaft_hint
+from algorithms.segmentation.pose import (
+    GuardOptions,
+    HeadPose,
+    PoseSource,
+    depth_sd_ratio,
+    head_pose,
+    shaft_hint,
+)
+from algorithms.segmentation.refine import RefinedHeadContour
 
 __all__ = [
     "CLASSES",
     "DEFAULT_MODEL",
     "DEFAULT_REFINE_MODEL",
+    "GuardOptions",
     "HeadContour",
+    "HeadPose",
     "ModelDescription",
     "ModelError",
+    "PoseSource",
     "ProbeMasks",
+    "RefinedHeadContour",
     "Segmenter",
+    "depth_sd_ratio",
     "head_pose",
     "segment",
     "shaft_hint",

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -16,7 +17,19 @@ from algorithms.lup.contour import ContourMode, extract_contour
 from algorithms.segmentation.crop import HeadCrop, head_crop, warp_to_crop
 from algorithms.segmentation.model import HeadContour, OnnxSegModel
 
-__all__ = ["HeadRefiner"]
+__all__ = ["HeadRefiner", "RefinedHeadContour"]
+
+
+@dataclass(frozen=True, slots=True)
+class RefinedHeadContour(HeadContour):
+    """The refinement pass's outline, with the first pass's head mask that placed its crop
+    (an independent estimate: `head_pose` checks the outline's pose against LUP on it).
+
+    Attributes:
+        first_pass_head: (H, W) bool head mask of the first pass, or None.
+    """
+
+    first_pass_head: np.ndarray | None = None
 
 
 class HeadRefiner:
@@ -76,7 +89,8 @@ class HeadRefiner:
             head_mask: (H, W) bool head mask of the first pass (places the crop).
 
         Returns:
-            (HeadContour in image pixels, (4, 2) image corners of the crop's interior), or
+            (RefinedHeadContour in image pixels, carrying `head_mask`; (4, 2) image corners
+            of the crop's interior), or
             (None, None) when the crop shows no usable single head.
         """
         out = self.head_probability(image, head_mask)
@@ -99,4 +113,5 @@ class HeadRefiner:
             p[:, 1] > H - 2.0)
         corners = crop.to_image(np.array([[1.5, 1.5], [w - 2.5, 1.5], [w - 2.5, h - 2.5],
                                           [1.5, h - 2.5]]))
-        return HeadContour(p, c.on_border | at_crop_edge | at_image_edge), corners
+        return RefinedHeadContour(p, c.on_border | at_crop_edge | at_image_edge,
+                                  head_mask), corners

@@ -10,20 +10,24 @@ threads unpinned, and the LUP pose errors (algorithms.metrics, thesis Sec. 2.4.1
 the segmentation beside those on the exact GT masks. The segmentation's pose is the default
 image -> pose path (`algorithms.segmentation.head_pose`: LUP on the sub-pixel head outline
 of the refinement pass, the head mask where that gives none); the errors of LUP on the
-first pass's head mask alone are reported beside them (`..._first_pass_mask`).
+first pass's head mask alone are reported beside them (`..._first_pass_mask`). `head_pose`'s
+consistency guard may reject a pose: `pose_source_counts` and `pose_rejections` say how
+often, and `lup_worst5_abs_depth_mm` gives the five largest |depth errors| (the guard's
+target: single gross failures).
 """
 
 from __future__ import annotations
 
 import os
 import time
+from collections import Counter
 from collections.abc import Callable
 
 import numpy as np
 
 from algorithms.lup import estimate_pose
 from algorithms.metrics import pose_errors
-from algorithms.segmentation import CLASSES, Segmenter, head_pose
+from algorithms.segmentation import CLASSES, GuardOptions, Segmenter, depth_sd_ratio, head_pose
 from scenarios.bench import machine_info, one_core
 
 HELD_OUT_PATIENTS = (-1, 1001, 1002)
@@ -121,6 +125,22 @@ def evaluate(seg: Segmenter, frames: list[dict], first_pass: Segmenter | None = 
 
     both = np.array([a.ok and b.ok for a, b in zip(gt_res, pred_res, strict=True)])
     e_gt, e_pred = errs(gt_res, both), errs(pred_res, both)
+
+    def worst5_depth_mm(res: list, sel: np.ndarray) -> list[float]:
+        tip = np.array([r.tip for r in res])[sel]
+        axis = np.array([r.axis for r in res])[sel]
+        e = np.abs(pose_errors(tip, axis, tips_gt[sel], axes_gt[sel]).in_plane_depth) * 1e3
+        return [round(float(v), 1) for v in np.sort(e)[::-1][:5]]
+
+    pred_ok = np.array([r.ok for r in pred_res])
+    # The guard drops poses whose depth LUP itself finds uncertain; where GT-mask LUP fails
+    # grossly on the same frame (a view, not a segmentation, problem) that removes its error
+    # from the GT side too and raises the ratio. Like for like: GT-mask LUP held to the same
+    # depth rule (it has no first pass to be compared with).
+    kappa = GuardOptions().max_depth_sd_ratio
+    gt_kept = np.array([r.ok and not depth_sd_ratio(r) > kappa for r in gt_res])
+    both_g = gt_kept & pred_ok
+    e_gt_g, e_pred_g = errs(gt_res, both_g), errs(pred_res, both_g)
     r4, g4 = rounded(e_pred), rounded(e_gt)
     out = {
         "frames": len(frames),
@@ -136,6 +156,16 @@ def evaluate(seg: Segmenter, frames: list[dict], first_pass: Segmenter | None = 
         "lup_errors_gt_masks": g4, "lup_errors_predicted_masks": r4,
         "lup_mae_ratio_predicted_over_gt": ratios(e_pred, e_gt),
         "frames_with_refined_outline": int(refined),
+        "lup_ok_gt_masks_guarded": int(gt_kept.sum()),
+        "lup_compared_guarded": int(both_g.sum()),
+        "lup_mae_ratio_predicted_over_gt_guarded": ratios(e_pred_g, e_gt_g),
+        "pose_source_counts": dict(Counter(r.source.value for r in pred_res)),
+        "pose_rejections": dict(Counter(f"{src.value}:{why}" for r in pred_res
+                                        for src, why in r.rejected)),
+        "lup_worst5_abs_depth_mm": {"gt_masks": worst5_depth_mm(gt_res, both),
+                                    "predicted": worst5_depth_mm(pred_res, both),
+                                    "predicted_all_posed_frames": worst5_depth_mm(
+                                        pred_res, pred_ok)},
     }
     if first_res:
         both1 = np.array([a.ok and b.ok for a, b in zip(gt_res, first_res, strict=True)])

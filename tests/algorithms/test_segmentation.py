@@ -213,3 +213,92 @@ def test_refined_outline_beats_the_thresholded_mask_for_lup_depth() -> None:
 def test_missing_refinement_model_names_the_file(tmp_path) -> None:
     with pytest.raises(ModelError, match="nope.onnx"):
         Segmenter(refine_model=tmp_path / "nope.onnx")
+
+
+# The consistency guard of `head_pose` (thresholds chosen on training-patient frames,
+# docs/segmentation.md). One side of the outline pushed out by this fraction of the head's
+# width makes LUP see a wider, so nearer, head: ~1/(1 + f) of the distance, far past the 25 %
+# the guard allows against the first pass's pose.
+CORRUPT_WIDTH_FRACTION = 0.6
+
+
+def _one_side_dilated(points: np.ndarray, fraction: float) -> np.ndarray:
+    """(N, 2) outline with the points on one side of its principal axis moved outwards by
+    `fraction` of its width across that axis."""
+    mu = points.mean(0)
+    _, vecs = np.linalg.eigh(np.cov((points - mu).T))
+    n = np.array([-vecs[1, 1], vecs[0, 1]])
+    across = (points - mu) @ n
+    out = points.copy()
+    out[across > 0] += fraction * np.ptp(across) * n
+    return out
+
+
+def test_guard_keeps_a_clean_outline_and_rejects_a_dilated_one() -> None:
+    """Fresh 960x540 frames of the default patient (never in training)."""
+    from algorithms.metrics import pose_errors
+    from algorithms.segmentation import (
+        GuardOptions,
+        PoseSource,
+        ProbeMasks,
+        RefinedHeadContour,
+        head_pose,
+    )
+
+    seg = Segmenter()
+    off = GuardOptions(max_depth_sd_ratio=np.inf, max_first_pass_depth_ratio=np.inf)
+    checked = 0
+    for f in _fresh_frames(4, 93):
+        T = f["T_cam_head"]
+        m = seg.segment(f["rgb"])
+        c = m.head_contour
+        assert isinstance(c, RefinedHeadContour) and c.first_pass_head is not None
+        h = head_pose(m, f["K"], f["dist"], 0.005, rng=np.random.default_rng(0))
+        if h.source is not PoseSource.OUTLINE or not np.isfinite(h.first_pass_depth_ratio):
+            continue  # the guard needs a clean outline pose and a first-pass pose
+        assert h.ok and h.reason == "" and h.rejected == () and h.lup is h.outline
+        assert abs(pose_errors(h.tip, h.axis, T[:3, 3], T[:3, 2]).in_plane_depth) < 5e-3
+        bad = ProbeMasks(m.head, m.shaft, m.labels, RefinedHeadContour(
+            _one_side_dilated(c.points, CORRUPT_WIDTH_FRACTION), c.on_border,
+            c.first_pass_head))
+        unguarded = head_pose(bad, f["K"], f["dist"], 0.005, rng=np.random.default_rng(0),
+                              guard=off)
+        if unguarded.source is not PoseSource.OUTLINE:
+            continue  # LUP found no pose on the corrupted outline: nothing to guard
+        # Without the guard the corrupted outline's pose is used, and is far off...
+        e = pose_errors(unguarded.tip, unguarded.axis, T[:3, 3], T[:3, 2]).in_plane_depth
+        assert abs(e) > 0.2 * T[2, 3], e
+        # ... with it, it is rejected, and the caller is told why.
+        g = head_pose(bad, f["K"], f["dist"], 0.005, rng=np.random.default_rng(0))
+        assert g.source is PoseSource.NONE and not g.ok, g
+        assert g.reason == "disagrees_with_first_pass"
+        assert g.rejected == ((PoseSource.OUTLINE, "disagrees_with_first_pass"),)
+        assert g.outline is not None and g.outline.ok and np.isnan(g.tip).all()
+        checked += 1
+    assert checked >= 2, checked
+
+
+def test_guard_rejects_an_uncertain_depth_and_says_so() -> None:
+    from algorithms.lup import LupResult
+    from algorithms.segmentation import GuardOptions, PoseSource, depth_sd_ratio, head_pose
+
+    tip = np.array([0.0, 0.06, 0.08])  # 0.1 m along its ray
+    cov = np.zeros((5, 5))
+    cov[:3, :3] = np.outer(tip, tip) / 0.1**2 * 0.002**2  # 2 mm sd along the ray only
+    cov[3:, 3:] = np.eye(2)
+    r = LupResult(ok=True, reason="", tip=tip, axis=np.array([1.0, 0, 0]), cov=cov)
+    assert depth_sd_ratio(r) == pytest.approx(0.02)
+    assert np.isnan(depth_sd_ratio(LupResult(ok=False, reason="empty_mask")))
+    # A frame whose outline LUP poses (the second of seed 94): with a zero tolerance both
+    # candidates are refused for their depth's uncertainty, in order, and no pose is given.
+    f = _fresh_frames(2, 94)[1]
+    m = Segmenter().segment(f["rgb"])
+    assert head_pose(m, f["K"], f["dist"], 0.005, rng=np.random.default_rng(0)).source is (
+        PoseSource.OUTLINE)
+    h = head_pose(m, f["K"], f["dist"], 0.005, rng=np.random.default_rng(0),
+                  guard=GuardOptions(max_depth_sd_ratio=1e-9))
+    assert h.source is PoseSource.NONE and h.reason == "depth_uncertain" and not h.ok
+    assert h.rejected == ((PoseSource.OUTLINE, "depth_uncertain"),
+                          (PoseSource.MASK, "depth_uncertain"))
+    with pytest.raises(ValueError, match="positive"):
+        GuardOptions(max_depth_sd_ratio=0.0)
