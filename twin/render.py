@@ -37,52 +37,43 @@ def _headless_gl() -> None:
         gl_context.GLContext = GLContext
 
 
-# glibc's default M_MMAP_THRESHOLD and M_TRIM_THRESHOLD (128 KiB), pinned; see
-# `pin_mmap_threshold`.
-MMAP_THRESHOLD = 128 * 1024
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # mallopt parameter numbers (malloc.h)
-_mmap_threshold_pinned = False
+# Render passes between two `release_free_heap` calls (each takes < 1 ms; a pass 10-60 ms).
+TRIM_PERIOD = 10
+_passes = 0
+_libc: ctypes.CDLL | None = None
 
 
-def pin_mmap_threshold() -> bool:
-    """Keep glibc's malloc from raising its mmap threshold as a frame's arrays are freed.
+def release_free_heap() -> bool:
+    """Return the free pages of malloc's heaps to the OS (glibc's `malloc_trim(0)`).
 
-    glibc serves blocks above M_MMAP_THRESHOLD with mmap and, by default, raises the
-    threshold to the size of every mmapped block freed. A frame's transient arrays sit
-    just above 128 KiB (the (82, 140, 3) uint32 segmentation image MuJoCo's renderer
-    makes, 138 kB) up to ~1 MB (the B-mode filter planes), so after the first frames they
-    are carved from the brk heap and grow it, and interleaved with long-lived blocks they
-    fragment it: the heap's free part grew by ~3 MB per 1000 soak steps while the bytes
-    in use stayed flat (docs/envs.md, Reliability). Setting the threshold explicitly (to
-    the default) turns that adjustment off, so such an array that the heap's free space cannot hold
-    is mapped (and unmapped when freed) rather than growing the heap; the trim
-    threshold, raised with it (to twice the largest block freed, e.g. while the twin was
-    built), goes back to its default too, so a free top of the heap is returned.
-    Process-wide and idempotent; a no-op (False) where malloc is not glibc's.
-
-    The pin costs a rendering env step ~5-10 % (the mapped arrays are page-faulted in
-    each time). Set LUSTWIN_MALLOC_PIN=0 in the environment to keep glibc's dynamic
-    thresholds for short, speed-bound runs (the resident set then grows ~3 MB per
-    1000 rendering steps); malloc settings of the user's own (MALLOC_MMAP_THRESHOLD_,
-    MALLOC_TRIM_THRESHOLD_, GLIBC_TUNABLES) are left alone as well.
+    A frame's transient arrays sit just above glibc's initial 128 KiB mmap threshold
+    (the (82, 140, 3) uint32 segmentation image MuJoCo's renderer makes, 138 kB) up to
+    ~1 MB (the B-mode filter planes). Freeing the first, mmapped ones raises the
+    threshold (glibc's default dynamic adjustment), so later ones are carved from the
+    brk heap; interleaved with long-lived blocks they fragment it, and its free part
+    grew by ~3 MB per 1000 soak steps while the bytes in use stayed flat (docs/envs.md,
+    Reliability). `malloc_trim(0)` hands back every whole free page, inside the heap as
+    well as at its top, so the resident set stays flat while the arrays keep their fast
+    reuse of heap memory (pinning the threshold instead kept it flat too but made a
+    rendering env step 10-15 % slower: every such array was page-faulted in afresh).
+    The renderer calls it every `TRIM_PERIOD` render passes. Process-wide; False where
+    malloc is not glibc's.
     """
-    global _mmap_threshold_pinned
-    if not _mmap_threshold_pinned and _pin_wanted():
-        try:
-            libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-            _mmap_threshold_pinned = bool(libc.mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)
-                                          and libc.mallopt(_M_TRIM_THRESHOLD, MMAP_THRESHOLD))
-        except (OSError, AttributeError):
-            return False
-    return _mmap_threshold_pinned
-
-
-def _pin_wanted() -> bool:
-    env = os.environ
-    if env.get("LUSTWIN_MALLOC_PIN", "1").strip() == "0":
+    global _libc
+    try:
+        if _libc is None:
+            _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        _libc.malloc_trim(0)
+    except (OSError, AttributeError):
         return False
-    return not any(k in env for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_",
-                                      "GLIBC_TUNABLES"))
+    return True
+
+
+def _count_pass() -> None:
+    global _passes
+    _passes += 1
+    if _passes % TRIM_PERIOD == 0:
+        release_free_heap()
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,7 +102,6 @@ class LaparoscopeRenderer:
 
     def __init__(self, twin: Twin, show_shaft: bool = True) -> None:
         _headless_gl()
-        pin_mmap_threshold()
         self.twin = twin
         m = twin.model
         c = twin.canvas
@@ -143,6 +133,7 @@ class LaparoscopeRenderer:
 
     def render_rgb(self) -> np.ndarray:
         """(H, W, 3) uint8 RGB of the current state."""
+        _count_pass()
         self._rgb.update_scene(self.twin.data, self.twin.camera_id, self.scene_option)
         rgb = self.twin.canvas.resample(self._rgb.render())
         if self.fov_mask is not None:
@@ -151,6 +142,7 @@ class LaparoscopeRenderer:
 
     def render_masks_depth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Head mask, shaft mask (H, W) bool and depth (H, W) float32 of the current state."""
+        _count_pass()
         r, twin = self._ids, self.twin
         r.update_scene(twin.data, twin.camera_id, self.scene_option)
         r.enable_segmentation_rendering()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 
@@ -60,41 +59,43 @@ def test_heap_figures_count_a_live_block_as_in_use():
     del block
 
 
-# After an 8 MB block is freed, where does a 4 MB one (more than the heap has free) go:
-# mmapped (hblkhd grows) or onto a grown brk heap? glibc's dynamic threshold grows the
-# heap, as it did for the per-frame arrays that fragmented the soak's resident set;
-# the renderer pins the threshold, so big blocks never grow the heap.
-_WHERE_4MB = """
+# A fragmented heap: 400 blocks of 100 kB, touched, each followed by a small block that
+# stays; the big ones are then freed, so the free space lies between live blocks, where
+# only malloc_trim(0) can return it. The thresholds are raised first, as glibc's dynamic
+# adjustment had raised them when the soak's resident set grew (other libraries loaded
+# by the import may have set them otherwise).
+_FRAGMENTED = """
 import ctypes, sys
 import twin.render
-from scenarios.soak import _MallInfo2
+from scenarios.soak import resident_mb
 libc = ctypes.CDLL("libc.so.6")
 libc.malloc.restype = ctypes.c_void_p
 libc.free.argtypes = [ctypes.c_void_p]
-libc.mallinfo2.restype = _MallInfo2
-if sys.argv[1] == "pinned":
-    assert twin.render.pin_mmap_threshold()
-if sys.argv[1] == "opted_out":
-    assert not twin.render.pin_mmap_threshold()
-libc.free(libc.malloc(8 << 20))
-before = libc.mallinfo2().hblkhd
-p = libc.malloc(4 << 20)
-print("mmap" if libc.mallinfo2().hblkhd - before >= 4 << 20 else "heap")
-libc.free(p)
+libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD: the 100 kB blocks come from the heap
+libc.mallopt(-1, 256 << 20)  # M_TRIM_THRESHOLD: free() keeps the heap's top
+big, small = [], []
+for _ in range(400):
+    p = libc.malloc(100_000)
+    ctypes.memset(p, 1, 100_000)
+    big.append(p)
+    small.append(libc.malloc(64))
+for p in big:
+    libc.free(p)
+before = resident_mb()
+if sys.argv[1] == "trim":
+    assert twin.render.release_free_heap()
+print(before - resident_mb())
 """
 
 
-def test_the_renderer_keeps_big_arrays_from_growing_the_brk_heap():
+def test_the_renderers_heap_release_returns_fragmented_free_memory():
     if not np.isfinite(heap_mb()[0]):
         pytest.skip("malloc is not glibc's (no mallinfo2)")
 
-    def where(mode: str, **env: str) -> str:
-        out = subprocess.run([sys.executable, "-c", _WHERE_4MB, mode], check=True,
-                             capture_output=True, text=True, timeout=60,
-                             env={**os.environ, **env})
-        return out.stdout.strip()
+    def released_mb(mode: str) -> float:
+        out = subprocess.run([sys.executable, "-c", _FRAGMENTED, mode], check=True,
+                             capture_output=True, text=True, timeout=60)
+        return float(out.stdout.strip())
 
-    assert where("dynamic") == "heap"  # what the soak's growth came from
-    assert where("pinned") == "mmap"
-    # A user's choice for speed: LUSTWIN_MALLOC_PIN=0 leaves glibc's dynamic threshold.
-    assert where("opted_out", LUSTWIN_MALLOC_PIN="0") == "heap"
+    assert released_mb("keep") < 5  # freed but kept: what the soak's growth came from
+    assert released_mb("trim") > 30  # of the 40 MB freed
