@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import multiprocessing
 import os
 from collections.abc import Iterator
 
@@ -44,12 +45,18 @@ def _one_core() -> Iterator[None]:
         os.sched_setaffinity(0, allowed)
 
 
-def _make(scale: float, render: bool, full_gt: bool, cpu: int | None = None) -> gym.Env:
-    if cpu is not None:
-        os.sched_setaffinity(0, {cpu})
+def _make(scale: float, render: bool, full_gt: bool) -> gym.Env:
     return gym.make(ENV_ID, intrinsics=CameraIntrinsics.laparoscope(scale=scale),
                     observe_laparoscope=render,
                     gt="full" if full_gt else "no_laparoscope_images")
+
+
+def _worker_env(scale: float, cpu: int) -> gym.Env:
+    """A rendering env for a vector-env worker process, pinned to `cpu`. AsyncVectorEnv also
+    calls the first env function in the parent (for the spaces): that one is not pinned."""
+    if multiprocessing.parent_process() is not None:
+        os.sched_setaffinity(0, {cpu})
+    return _make(scale, True, False)
 
 
 def _envrate(scale: float, render: bool, full_gt: bool, n: int
@@ -76,8 +83,7 @@ def _envrate(scale: float, render: bool, full_gt: bool, n: int
 def _vector_rate(scale: float, n_envs: int, n: int) -> float:
     """Env steps/s summed over `n_envs` rendering envs in their own processes."""
     cpus = sorted(os.sched_getaffinity(0))
-    fns = [functools.partial(_make, scale, True, False, cpus[i % len(cpus)])
-           for i in range(n_envs)]
+    fns = [functools.partial(_worker_env, scale, cpus[i % len(cpus)]) for i in range(n_envs)]
     envs = gym.vector.AsyncVectorEnv(fns, context="spawn")
     try:
         envs.reset(seed=list(range(n_envs)))
