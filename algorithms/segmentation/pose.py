@@ -1,12 +1,14 @@
-# Image -> pose with a consistency guard. A candidate pose (LUP on the refined outline, then on
-# the head mask) is kept only if (1) LUP's own covariance puts the tip's distance along its
-# viewing ray within `max_depth_sd_ratio` of that distance (a wrong outline that fakes a cap
-# or a line gives an ill-conditioned fit: 14-25 mm sd, 270-370 mm off on training frames),
-# and (2) where the first pass's head mask gives a LUP pose, their distances agree within
-# `max_first_pass_depth_ratio` (a consistently widened or narrowed outline is a fine cylinder
-# to LUP, only an independent estimate sees it). The axis is not compared: the first pass's
-# axis is off by up to 40 deg on good frames. Thresholds: docs/segmentation.md.
-"""Image -> pose: LUP on a segmentation, from its refined head outline when there is one."""
+"""Image -> pose: LUP on a segmentation, from its refined head outline when there is one.
+
+The consistency guard: a candidate pose (LUP on the refined outline, then on
+the head mask) is kept only if (1) LUP's own covariance puts the tip's distance along its
+viewing ray within `max_depth_sd_ratio` of that distance (a wrong outline that fakes a cap
+or a line gives an ill-conditioned fit: 14-25 mm sd, 270-370 mm off on training frames),
+and (2) where the first pass's head mask gives a LUP pose, their distances agree within
+`max_first_pass_depth_ratio` (a consistently widened or narrowed outline is a fine cylinder
+to LUP, only an independent estimate sees it). The axis is not compared: the first pass's
+axis is off by up to 40 deg on good frames. Thresholds: docs/segmentation.md.
+"""
 
 from __future__ import annotations
 
