@@ -192,8 +192,6 @@ class RegistrationCase:
         (intraoperative, possibly evolved) tumour. gt_T_cam_head: (4, 4). gt_e: the extrinsic.
         gt_landmarks: {"falciform", "ridge"}: (L, 3) deformed landmark polylines.
     us_image_size: (n_u, n_v) px of the ultrasound image (its field of view).
-    mask_shaft: (H, W) bool probe-shaft mask of the same image (empty when the shaft is
-        hidden); its centroid tells LUP which end of the head is the articulation.
     """
 
     liver_vertices: np.ndarray
@@ -224,7 +222,6 @@ class RegistrationCase:
     gt_e: float
     gt_landmarks: dict[str, np.ndarray]
     us_image_size: tuple[int, int] = (256, 384)
-    mask_shaft: np.ndarray | None = None
 
 
 def tumour_profile(mask: np.ndarray) -> np.ndarray:
@@ -296,5 +293,4 @@ def registration_case(twin: Twin, frame: LaparoscopeFrame, us: UltrasoundFrame, 
         gt_tumour_vertices=apply_T(T_cam_world, twin.tumours_world()[tumour]),
         gt_T_cam_head=twin.T_cam_head(), gt_e=float(g.extrinsic_e),
         gt_landmarks=marks_cam, us_image_size=(g.n_u, g.n_v),
-        mask_shaft=frame.mask_shaft.copy(),
     )

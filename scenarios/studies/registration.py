@@ -181,15 +181,6 @@ class Registration:
         return "" if self.contact is not None else (self.lup.reason or self.base.reason)
 
 
-def shaft_hint(mask_shaft: np.ndarray | None) -> np.ndarray | None:
-    """(2,) centroid (x, y) px of a visible shaft: LUP's hint for the articulation end of
-    the head (a lone head mask cannot tell its tip from its back); None without a shaft."""
-    if mask_shaft is None or not mask_shaft.any():
-        return None
-    rows, cols = np.nonzero(mask_shaft)
-    return np.array([cols.mean(), rows.mean()])
-
-
 def register_case(case: RegistrationCase, T0: np.ndarray, seed: int,
                   full: bool = True, options: RefineOptions | None = None) -> Registration:
     """Register `case` from the initial placement `T0` (camera <- preop): the base method,
@@ -203,8 +194,7 @@ def register_case(case: RegistrationCase, T0: np.ndarray, seed: int,
     us = us_observation(case)
     probe = ProbeModel(case.probe_radius, case.head_length, case.transducer_length,
                        case.us_start)
-    lup = estimate_pose(case.mask_head, case.K, case.dist, radius=case.probe_radius,
-                        back_hint_px=shaft_hint(case.mask_shaft))
+    lup = estimate_pose(case.mask_head, case.K, case.dist, radius=case.probe_radius)
     o = options or RefineOptions(seed=seed)
     reg = Registration(model, ann, us, lup, reg_prp_to_lap(model, ann, case.K, T0, o.base))
     if not lup.ok or not reg.base.ok:

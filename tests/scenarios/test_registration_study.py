@@ -76,24 +76,3 @@ def test_cases_have_a_true_extrinsic_the_nominal_does_not_meet() -> None:
         g = us_geometry(1e-3 * c.us_e_mm)
         g.check_probe(ProbeGeometry())  # the shifted aperture stays on the head
         assert g.extrinsic_e == pytest.approx(1e-3 * c.us_e_mm)
-
-
-def test_shaft_hint_lies_on_the_articulation_side_of_the_head() -> None:
-    from scenarios.studies.registration import shaft_hint
-    from twin.annotations import project_pinhole, registration_case
-    from twin.render import LaparoscopeRenderer
-    from twin.sim import ProbeCommand, Twin
-    from twin.ultrasound import UltrasoundProbe
-
-    twin = Twin(seed=0)
-    twin.set_probe(ProbeCommand(insertion=0.18), teleport=True)  # shaft in view
-    with LaparoscopeRenderer(twin) as r:
-        case = registration_case(twin, r.render(), UltrasoundProbe(twin).frame(), 0)
-    assert case.mask_shaft.any()
-    hint = shaft_hint(case.mask_shaft)
-    T = case.gt_T_cam_head
-    tip, back = (project_pinhole(p[None], case.K)[0]
-                 for p in (T[:3, 3], T[:3, 3] - case.head_length * T[:3, 2]))
-    assert np.linalg.norm(hint - back) < np.linalg.norm(hint - tip)
-    assert shaft_hint(np.zeros_like(case.mask_shaft)) is None
-    assert shaft_hint(None) is None
