@@ -380,7 +380,10 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
     if not converged and o.max_rounds > 0:
         flags.append("not_converged")
     ratio = prob.depth_ratio(model.tumour(pose), xi, theta, e) if prob.has_tumour else None
-    if prob.has_tumour and tumour_mismatch(rounds[-1].get("C7", 0.0), ratio, o):
+    # Only a refinement that fitted the ultrasound (lines 5-11) can say the preop tumour does
+    # not match it; after lines 1-4 alone a mismatch is the start's misalignment.
+    if (prob.has_tumour and o.max_rounds > 0
+            and tumour_mismatch(rounds[-1].get("C7", 0.0), ratio, o)):
         flags.append("tumour_mismatch")
     return RefineResult(True, "", flags, pose, xi, float(theta), float(e), model.tumour(pose),
                         rounds, base.pose, np.asarray(xi0, dtype=np.float64).copy(),

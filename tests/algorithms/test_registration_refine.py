@@ -18,6 +18,7 @@ from algorithms.registration.refine import (
     _Problem,
     register,
     theta_of,
+    tumour_mismatch,
 )
 from algorithms.spherocylinder import silhouette_contour
 from twin.anatomy import default_patient, tetrahedralize
@@ -158,8 +159,6 @@ def test_c8_in_the_differential_evolution_recovers_the_extrinsic(setup) -> None:
 
 
 def test_a_grown_tumour_is_flagged_by_its_depth_extent(setup) -> None:
-    from algorithms.registration.refine import tumour_mismatch
-
     o = RefineOptions()
     for scale, flagged in ((1.0, False), (1.4, True)):
         prob, pose, xi = _us_problem(setup, 0.0, scale)
@@ -168,6 +167,21 @@ def test_a_grown_tumour_is_flagged_by_its_depth_extent(setup) -> None:
         # the size test alone (C7 below its threshold, as for a tumour the border cuts)
         assert bool(tumour_mismatch(0.0, ratio, o)) == flagged
     assert not tumour_mismatch(0.5, None, o) and tumour_mismatch(2.0, None, o)
+
+
+def test_without_the_refinement_loop_no_tumour_mismatch_is_claimed(setup) -> None:
+    # Lines 1-4 never fit the ultrasound, so they cannot tell a grown tumour from the
+    # start's misalignment: the depth ratio is reported, the flag is not raised.
+    model, ann, _, _ = setup
+    prob, _, xi = _us_problem(setup, 0.0, scale=1.4)
+    # (this synthetic probe lies inside the liver: let the contact step run anyway)
+    o = RefineOptions(max_rounds=0, lup_tilts_deg=0.0, max_penetration=1.0)
+    res = register(model, ann, K, T_NOMINAL, prob.contour, xi, prob.us, ProbeModel(),
+                   options=o)
+    assert res.ok and res.depth_ratio is not None and res.depth_ratio > 1.25
+    assert "tumour_mismatch" not in res.flags
+    # The same numbers after a refinement would be flagged.
+    assert tumour_mismatch(res.rounds[-1]["C7"], res.depth_ratio, o)
 
 
 def test_c4_tolerates_an_indentation_up_to_indent_tol(setup) -> None:
