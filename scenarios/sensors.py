@@ -184,6 +184,15 @@ def scaled_noise(gain: float, focal_px: float):
                                tip_sd_px=d.tip_sd_px * k)
 
 
+def noisy_image(img: np.ndarray, std: float, rng: np.random.Generator) -> np.ndarray:
+    """uint8 `img` plus zero-mean Gaussian noise of `std` grey levels, rounded and clipped
+    to 0-255; `img` itself (nothing drawn) when `std` is 0."""
+    if not std:
+        return img
+    noisy = img + rng.normal(0.0, std, img.shape)
+    return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+
+
 class EstimationLoop:
     """One episode's sensors (`[sensors]`) and estimator: what it sees of each frame.
 
@@ -237,11 +246,7 @@ class EstimationLoop:
 
     def sense_rgb(self, rgb: np.ndarray) -> np.ndarray:
         """(H, W, 3) uint8 RGB as sensed: with N(0, rgb_noise_sigma) grey levels added."""
-        sigma = self.spec.rgb_noise_sigma
-        if sigma == 0:
-            return rgb
-        noisy = rgb + self._rng_rgb.normal(0.0, sigma, rgb.shape)
-        return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+        return noisy_image(rgb, self.spec.rgb_noise_sigma, self._rng_rgb)
 
     def masks(self, twin: Any, rgb: np.ndarray | None, mask_head: np.ndarray,
               mask_shaft: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:

@@ -27,7 +27,14 @@ import numpy as np
 
 from algorithms.lup import estimate_pose
 from algorithms.metrics import pose_errors
-from algorithms.segmentation import CLASSES, GuardOptions, Segmenter, depth_sd_ratio, head_pose
+from algorithms.segmentation import (
+    CLASSES,
+    GuardOptions,
+    Segmenter,
+    depth_sd_ratio,
+    head_pose,
+    shaft_hint,
+)
 from scenarios.bench import machine_info, one_core
 
 HELD_OUT_PATIENTS = (-1, 1001, 1002)
@@ -71,11 +78,6 @@ def _best_rate(fn: Callable[[int], object], n: int, repeats: int) -> float:
     return n / best
 
 
-def _shaft_hint(mask_shaft: np.ndarray) -> np.ndarray | None:
-    ys, xs = np.nonzero(mask_shaft)
-    return np.array([xs.mean(), ys.mean()]) if len(xs) >= 20 else None
-
-
 def evaluate(seg: Segmenter, frames: list[dict], first_pass: Segmenter | None = None) -> dict:
     """IoU, confusion and LUP errors of `seg` on rendered frames (no timing); with
     `first_pass` (a Segmenter without refinement), also LUP's errors on its head masks."""
@@ -95,7 +97,7 @@ def evaluate(seg: Segmenter, frames: list[dict], first_pass: Segmenter | None = 
         axes_gt.append(T[:3, 2])
         g = np.random.default_rng(0)
         gt_res.append(estimate_pose(f["mask_head"], f["K"], f["dist"], RADIUS, rng=g,
-                                    back_hint_px=_shaft_hint(f["mask_shaft"])))
+                                    back_hint_px=shaft_hint(f["mask_shaft"])))
         pred_res.append(head_pose(m, f["K"], f["dist"], RADIUS, rng=np.random.default_rng(0)))
         refined += m.head_contour is not None
         if first_pass is not None:
@@ -104,7 +106,7 @@ def evaluate(seg: Segmenter, frames: list[dict], first_pass: Segmenter | None = 
                                  minlength=9).reshape(3, 3)
             first_res.append(estimate_pose(m1.head, f["K"], f["dist"], RADIUS,
                                            rng=np.random.default_rng(0),
-                                           back_hint_px=_shaft_hint(m1.shaft)))
+                                           back_hint_px=shaft_hint(m1.shaft)))
     iou = {c: float(conf[k, k] / max(conf[k].sum() + conf[:, k].sum() - conf[k, k], 1))
            for k, c in enumerate(CLASSES)}
     rows = conf / np.maximum(conf.sum(1, keepdims=True), 1)

@@ -20,6 +20,7 @@ import numpy as np
 from gymnasium import spaces
 
 from scenarios.envs.options import ActionMode, EnvOptions, GTMode
+from scenarios.sensors import noisy_image
 from twin.config import SceneConfig
 from twin.gt import ground_truth, ultrasound_ground_truth
 from twin.mjcf import PROBE_JOINTS, PROBE_RANGES
@@ -45,15 +46,6 @@ _IMAGE_FIELDS = ("mask_head", "mask_shaft", "depth")
 # Full scale of the probe's force sensor, N (readings saturate there); well above any
 # force a surgeon presses a LUS probe with (about 1 N) and the default force_limit.
 FORCE_RANGE = 20.0
-
-
-def _noisy_image(img: np.ndarray, std: float, rng: np.random.Generator) -> np.ndarray:
-    """uint8 `img` plus zero-mean Gaussian noise of `std` grey levels, rounded and
-    clipped; `img` itself when `std` is 0."""
-    if not std:
-        return img
-    noisy = img + rng.normal(0.0, std, img.shape).astype(np.float32)
-    return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
 
 
 def default_target_tumour(twin: Twin) -> int:
@@ -343,10 +335,10 @@ class LusEnv(gym.Env):
         obs: dict[str, Any] = {}
         rng = self.np_random
         if o.observe_laparoscope:
-            obs["laparoscope"] = _noisy_image(rgb, o.rgb_noise_std, rng)
+            obs["laparoscope"] = noisy_image(rgb, o.rgb_noise_std, rng)
         if o.observe_ultrasound:
             bmode = cv2.resize(us.bmode, (w, h), interpolation=cv2.INTER_AREA)
-            obs["ultrasound"] = _noisy_image(bmode, o.us_noise_std, rng)[..., None]
+            obs["ultrasound"] = noisy_image(bmode, o.us_noise_std, rng)[..., None]
         if o.observe_joints:
             joints = twin.probe_joints()
             if any(o.joint_noise_std):
