@@ -118,6 +118,13 @@ def transducer_samples(radius: float, start: float, length: float, n: int = 32) 
 # ------------------------------------------------------------------ closest points on a mesh
 
 
+def enclosed_volume(vertices: FloatArray, faces: IntArray) -> float:
+    """Volume (m^3) enclosed by a closed, consistently oriented triangle mesh (divergence
+    theorem; the absolute value, so either orientation)."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    return abs(float(np.einsum("ij,ij->", a, np.cross(b, c)))) / 6.0
+
+
 def vertex_normals(vertices: FloatArray, faces: IntArray) -> FloatArray:
     """(V, 3) unit area-weighted vertex normals of an outward-oriented surface."""
     tri = vertices[faces]

@@ -23,6 +23,7 @@ from algorithms.registration.base import (
 )
 from algorithms.registration.blas import single_threaded_blas
 from algorithms.registration.geometry import (
+    enclosed_volume,
     head_pose,
     probe_samples,
     query_surface,
@@ -90,6 +91,10 @@ class RefineOptions:
             the size change thesis 5.4.3 (iv) calls significant), tested when the profile
             spans at least mismatch_min_depth (m) in depth. C7 is centred and compares only
             what the image shows, so a grown tumour cut by the image border passes C7.
+        mismatch_volume: so does a registered tumour whose volume differs from the preop
+            model's by more than this fraction: to fit the profile (C9) the deformation had
+            to inflate or shrink it, which the near-incompressible liver (nu = 0.45) does
+            not do (at most 3 % on the study's cases without evolution; docs).
         lup_tilts_deg, lup_tilt_step_deg, lup_c3_tol_px: the LUP branch choice (line 2.5,
             see `_lup_branch`): head tilts searched (+-, step), and how close to the best C3 a
             branch's C3 must be to compete on contact; lup_tilts_deg = 0 keeps the LUP pose.
@@ -109,6 +114,9 @@ class RefineOptions:
             of lines 2-4; None: the thesis objective).
         gn_free: what the Gauss-Newton steps (lines 3, 9) move: "all" (rigid placement and
             deformation, as the thesis) or "deform" (the base method's placement is kept).
+        lambda9: weight of C9 (not in the thesis: the US profile points to the model tumour's
+            surface, mean mm^2 over the profile's points) in line 9, as lambda8; 0 leaves it
+            out (the thesis' line 9).
     """
 
     lambda2: float = 0.1
@@ -135,11 +143,13 @@ class RefineOptions:
     indent_tol: float = 0.005
     mismatch_size: float = 0.2
     mismatch_min_depth: float = 0.005
+    mismatch_volume: float = 0.05
     converge_c8_mm: float | None = 1.0
     max_penetration: float = 0.010
     de_prior_sigma: tuple[float, float, float, float] | None = (np.radians(1.0), 0.0005,
                                                                 np.radians(2.5), 0.003)
     de_lambda8: float = 3.0
+    lambda9: float = 3.0
     base: BaseOptions = field(default_factory=BaseOptions)
 
 
@@ -160,6 +170,7 @@ class RefineResult:
         depth_ratio: depth extent of the US profile over that of the registered tumour's
             section (both within the field of view) after refinement; None when not
             measured (no tumour, or a profile under `RefineOptions.mismatch_min_depth`).
+        volume_ratio: the registered tumour's volume over the preop model's.
     """
 
     ok: bool
@@ -176,6 +187,7 @@ class RefineResult:
     seconds: float = 0.0
     history: SolveHistory | None = None
     depth_ratio: float | None = None
+    volume_ratio: float = 1.0
 
     @property
     def show_ar(self) -> bool:
@@ -247,6 +259,8 @@ class _Problem:
             sl = terms.slice_tumour(tum, self.tfaces, T, fov=self.fov)
             out["C7"] = 1e3 * terms.c7_profile_shape(self.profile, sl)
             out["C8"] = 1e3 * terms.c8_profile_position(self.profile, sl)
+            out["C9"] = 1e3 * terms.c9_profile_surface(self.profile_cam(xi, theta, e), tum,
+                                                       self.tfaces)
         return out
 
     # ---- Gauss-Newton blocks (line 3 and line 9)
@@ -287,6 +301,22 @@ class _Problem:
                 Jp = m.chain(J8, pre.tumour_vertices, m.W3_tumour, pose) if jac else None
                 out.append(Block("C8", o.lambda8 * 1e6, r8, Jp))
             return out
+
+        return fn
+
+    def profile_cam(self, xi: FloatArray, theta: float, e: float) -> FloatArray:
+        """(P, 3) the US profile points (inside the field of view) in cam at (xi, theta, e)."""
+        return terms.us_points_cam(self.profile, terms.T_cam_us(xi, theta, e, self.us.T_head_us0))
+
+    def c9_blocks(self, xi: FloatArray, theta: float, e: float, lam: float):
+        """Residual function of C9 for this image's profile placed at (xi, theta, e), mm."""
+        m = self.model
+        Q = self.profile_cam(xi, theta, e)
+
+        def fn(pose: Pose, jac: bool = True) -> list[Block]:
+            r, J = terms.c9_residuals(Q, m.tumour(pose), self.tfaces)
+            Jp = m.chain(J, m.preop.tumour_vertices, m.W3_tumour, pose) if jac else None
+            return [Block("C9", lam * 1e6, r, Jp)]
 
         return fn
 
@@ -367,9 +397,12 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
                 xi, theta, e = _de_step(prob, pose, xi, theta, e, o, seed=o.seed + k)
             # Lines 8-9: Gauss-Newton on D for C1 + l2 C2 + l4 C4 + l5 C5 + l8 C8.
             U_prev = pose.U.copy()
-            fn = prob.combined(fn2, prob.contact_blocks(xi, theta, e, with_tumour=True))
-            pose, hist = levenberg_marquardt(model, pose, fn, w1=w1, free=o.gn_free,
-                                             max_iter=o.gn_iterations, history=hist)
+            fns = [fn2, prob.contact_blocks(xi, theta, e, with_tumour=True)]
+            if o.lambda9 > 0 and prob.has_tumour:
+                fns.append(prob.c9_blocks(xi, theta, e, o.lambda9 / len(prob.profile)))
+            pose, hist = levenberg_marquardt(model, pose, prob.combined(*fns), w1=w1,
+                                             free=o.gn_free, max_iter=o.gn_iterations,
+                                             history=hist)
             rounds.append(prob.costs(pose, xi, theta, e))
             # Line 10: convergence on the control-node displacements.
             settled = (not prob.has_tumour or o.converge_c8_mm is None
@@ -379,15 +412,18 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
                 break
     if not converged and o.max_rounds > 0:
         flags.append("not_converged")
-    ratio = prob.depth_ratio(model.tumour(pose), xi, theta, e) if prob.has_tumour else None
+    tum = model.tumour(pose)
+    ratio = prob.depth_ratio(tum, xi, theta, e) if prob.has_tumour else None
+    tfaces = model.preop.tumour_faces
+    vol = enclosed_volume(tum, tfaces) / enclosed_volume(model.preop.tumour_vertices, tfaces)
     # Only a refinement that fitted the ultrasound (lines 5-11) can say the preop tumour does
     # not match it; after lines 1-4 alone a mismatch is the start's misalignment.
     if (prob.has_tumour and o.max_rounds > 0
-            and tumour_mismatch(rounds[-1].get("C7", 0.0), ratio, o)):
+            and tumour_mismatch(rounds[-1].get("C7", 0.0), ratio, o, vol)):
         flags.append("tumour_mismatch")
-    return RefineResult(True, "", flags, pose, xi, float(theta), float(e), model.tumour(pose),
-                        rounds, base.pose, np.asarray(xi0, dtype=np.float64).copy(),
-                        time.perf_counter() - t0, hist, ratio)
+    return RefineResult(True, "", flags, pose, xi, float(theta), float(e), tum, rounds,
+                        base.pose, np.asarray(xi0, dtype=np.float64).copy(),
+                        time.perf_counter() - t0, hist, ratio, vol)
 
 
 def e_range(probe: ProbeModel, fov: FloatArray | None, bounds: tuple[float, float]
@@ -403,11 +439,13 @@ def e_range(probe: ProbeModel, fov: FloatArray | None, bounds: tuple[float, floa
     return (lo, hi) if lo <= hi else (0.0, 0.0)
 
 
-def tumour_mismatch(c7_mm: float, depth_ratio: float | None, o: RefineOptions) -> bool:
+def tumour_mismatch(c7_mm: float, depth_ratio: float | None, o: RefineOptions,
+                    volume_ratio: float = 1.0) -> bool:
     """Thesis 5.4.4: the preop tumour does not match the US profile (AR should not be
-    shown) when C7 (mm) stays above o.mismatch_mm or the depth extents differ by more than
-    the factor o.mismatch_size (`_Problem.depth_ratio`; None: not measured)."""
-    if c7_mm > o.mismatch_mm:
+    shown) when C7 (mm) stays above o.mismatch_mm, the depth extents differ by more than
+    the factor o.mismatch_size (`_Problem.depth_ratio`; None: not measured), or the
+    registered tumour's volume is off the preop one's by more than o.mismatch_volume."""
+    if c7_mm > o.mismatch_mm or abs(volume_ratio - 1.0) > o.mismatch_volume:
         return True
     return bool(depth_ratio is not None
                 and abs(np.log(depth_ratio)) > np.log1p(o.mismatch_size))

@@ -1,8 +1,9 @@
-# The cost terms C2-C8 of thesis 5.3.2 (C1 is `deformation.NeoHookean.energy`). Everything is
-# in the cam (Lap) frame, metres, undistorted pixels; the probe pose is xi = (alpha, beta, T)
-# and theta with R = Rx(alpha) Ry(beta) Rz(theta); the US image frame is T_head_us(e), the
-# e = 0 frame shifted by e towards the articulation (head -z), as in DESIGN.md.
-"""Cost terms C2-C8 of the multimodal registration (thesis 5.3.2).
+# The cost terms C2-C8 of thesis 5.3.2 and our C9 (C1 is `deformation.NeoHookean.energy`).
+# Everything is in the cam (Lap) frame, metres, undistorted pixels; the probe pose is
+# xi = (alpha, beta, T) and theta with R = Rx(alpha) Ry(beta) Rz(theta); the US image frame
+# is T_head_us(e), the e = 0 frame shifted by e towards the articulation (head -z), as in
+# DESIGN.md.
+"""Cost terms C2-C8 of the multimodal registration (thesis 5.3.2), and C9 (not in the thesis).
 
 Each `c*` function returns the thesis value of the term exactly as defined; the smooth
 terms also have a `*_residuals` form (r, dr/dX) for Gauss-Newton, whose squared sum is the
@@ -444,3 +445,34 @@ def c8_residuals(profile_m: FloatArray, tumour_cam: FloatArray, faces: IntArray,
     P = np.concatenate(pts)
     rows = np.tile(np.arange(3), (len(P), 1))
     return p_bar - u_bar, _sparse_points(rows, P, B, 3, len(X))
+
+
+def us_points_cam(profile_m: FloatArray, T_cam_us_: FloatArray) -> FloatArray:
+    """(P, 3) cam-frame positions of US-plane points (P, 2), m (E S p of thesis 5.3.2)."""
+    T = np.asarray(T_cam_us_, dtype=np.float64)
+    p = np.asarray(profile_m, dtype=np.float64).reshape(-1, 2)
+    return p @ T[:3, :2].T + T[:3, 3]
+
+
+def c9_profile_surface(profile_cam: FloatArray, tumour_cam: FloatArray, faces: IntArray
+                       ) -> float:
+    """C9 (not in the thesis) = 1/P sum_p |d+-(E S p, surf(tumour(D)))|, metres: the mean
+    distance of the US tumour profile points, placed in 3D by the probe pose, to the model
+    tumour's surface.
+
+    Unlike C7 and C8, which compare the profile with the section inside the plane, C9 also
+    sees how far the plane is from the tumour's centre (a plane off-centre cuts a smaller
+    section, so the profile points lie inside the model), and with several US images at
+    different probe positions (a sweep) the tumour's position across the planes.
+    """
+    if len(profile_cam) == 0:
+        return 0.0
+    return float(np.abs(query_surface(profile_cam, tumour_cam, faces).signed).mean())
+
+
+def c9_residuals(profile_cam: FloatArray, tumour_cam: FloatArray, faces: IntArray
+                 ) -> tuple[FloatArray, sp.csr_matrix]:
+    """Least-squares C9: r_p = d+-(E S p, surf(tumour(D))) (P,), m, and dr/d(tumour vertices)."""
+    X = np.asarray(tumour_cam, dtype=np.float64)
+    q = query_surface(profile_cam, X, faces)
+    return q.signed, surface_jacobian(q, faces, len(X))

@@ -160,6 +160,7 @@ def _scores(case: RegistrationCase, model: DeformableModel, res: RefineResult | 
             X = np.column_stack([p, np.zeros(len(p))]) @ T[:3, :3].T + T[:3, 3]
             out["tre_icp_mm"] = tre_us_contour_mm(X, tum, case.tumour_faces)["tre_mm"]
         out["flags"] = list(res.flags)
+        out["volume_ratio"] = res.volume_ratio
     return out
 
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from algorithms.registration import terms
 from algorithms.registration.base import BaseOptions, ImageAnnotations
-from algorithms.registration.geometry import head_pose, xi_from_axis
+from algorithms.registration.geometry import enclosed_volume, head_pose, xi_from_axis
 from algorithms.registration.model import DeformableModel, PreopModel
 from algorithms.registration.refine import (
     ProbeModel,
@@ -78,6 +79,7 @@ def test_no_ultrasound_tumour_is_flagged_and_theta_faces_the_liver(setup) -> Non
     assert set(res.rounds[0]) == {"C1", "C2", "C3", "C4", "C5", "C6"}
     assert res.rounds[0]["C3"] < 0.1  # the contour is the model's own outline
     assert res.tumour_cam.shape == model.preop.tumour_vertices.shape
+    assert res.volume_ratio == pytest.approx(1.0, abs=RefineOptions().mismatch_volume)
 
 
 
@@ -124,8 +126,6 @@ def test_a_probe_pose_that_does_not_fit_its_contour_is_not_used(setup) -> None:
 def _us_problem(setup, e_true: float, scale: float = 1.0, options: RefineOptions | None = None):
     """A probe whose US plane cuts the model tumour 10 mm deep; the US profile is the section
     of the (optionally scaled) tumour by the plane placed with the true extrinsic e_true."""
-    from algorithms.registration import terms
-
     model, ann, _, _ = setup
     pose = model.rest_pose(T_NOMINAL)
     tum = model.tumour(pose)
@@ -138,8 +138,11 @@ def _us_problem(setup, e_true: float, scale: float = 1.0, options: RefineOptions
     big = c + scale * (tum - c)
     sl = terms.slice_tumour(big, model.preop.tumour_faces, terms.T_cam_us(xi, 0.0, e_true,
                                                                            T_HEAD_US0))
+    # The section's samples in order around it, as the outline of a US mask is.
+    d = sl.points - sl.points.mean(0)
+    outline = sl.points[np.argsort(np.arctan2(d[:, 1], d[:, 0]))]
     scale_px = np.array([1e-4, 1e-4])
-    us = UltrasoundObservation(sl.points / scale_px, scale_px, T_HEAD_US0)
+    us = UltrasoundObservation(outline / scale_px, scale_px, T_HEAD_US0)
     contour = silhouette_contour(tip, axis, 0.005, 0.030, K).outline
     prob = _Problem(model, ann, K, contour, us, ProbeModel(), options or RefineOptions())
     return prob, pose, xi
@@ -222,3 +225,51 @@ def test_e_keeps_the_aperture_on_the_head() -> None:
     lo, hi = e_range(probe, np.array([0.024, 0.06]), (-0.005, 0.005))
     assert lo == pytest.approx(-0.001) and hi == pytest.approx(0.005)
     assert e_range(probe, None, (-0.005, 0.005)) == (-0.005, 0.005)
+
+
+def test_c9_brings_back_a_tumour_displaced_across_the_us_plane(setup) -> None:
+    # The US plane cuts the true tumour through its centre; the model tumour lies 3 mm off
+    # the plane. C8 (in-plane centroids) cannot see that; C9 pulls the tumour back onto the
+    # plane through its centre.
+    from algorithms.registration.solver import levenberg_marquardt
+
+    prob, pose, xi = _us_problem(setup, 0.0)
+    n = terms.T_cam_us(xi, 0.0, 0.0, T_HEAD_US0)[:3, 2]
+    c_true = prob.model.tumour(pose).mean(0)
+    T_off = T_NOMINAL.copy()
+    T_off[:3, 3] += 0.003 * n
+    start = prob.model.rest_pose(T_off)
+
+    def offset_mm(p) -> float:
+        return 1e3 * float(n @ (prob.model.tumour(p).mean(0) - c_true))
+
+    assert offset_mm(start) == pytest.approx(3.0, abs=1e-6)
+    c8 = prob.contact_blocks(xi, 0.0, 0.0, with_tumour=True)
+    after8, _ = levenberg_marquardt(prob.model, start, lambda p, j=True: c8(p, j)[2:],
+                                    w1=100.0, free="deform", max_iter=8)
+    assert abs(offset_mm(after8)) > 2.5
+    c9 = prob.c9_blocks(xi, 0.0, 0.0, 3.0 / len(prob.profile))
+    after9, _ = levenberg_marquardt(prob.model, start, c9, w1=100.0, free="deform", max_iter=8)
+    assert abs(offset_mm(after9)) < 1.5  # the rest is taken up by deforming the tumour
+    assert prob.costs(after9, xi, 0.0, 0.0)["C9"] < 0.1
+
+
+def test_a_tumour_the_refinement_had_to_inflate_is_flagged(setup) -> None:
+    # C9 fits the model tumour's surface to the US profile; for a grown tumour (1.4x) the
+    # deformation inflates the model tumour, which the near-incompressible liver does not.
+    from algorithms.registration.solver import levenberg_marquardt
+
+    o = RefineOptions()
+    ratios = {}
+    for scale in (1.0, 1.4):
+        prob, pose, xi = _us_problem(setup, 0.0, scale)
+        c9 = prob.c9_blocks(xi, 0.0, 0.0, o.lambda9 / len(prob.profile))
+        fitted, _ = levenberg_marquardt(prob.model, pose, c9, w1=100.0, free="deform",
+                                        max_iter=8)
+        F = prob.tfaces
+        ratios[scale] = (enclosed_volume(prob.model.tumour(fitted), F)
+                         / enclosed_volume(prob.model.preop.tumour_vertices, F))
+    assert abs(ratios[1.0] - 1.0) < o.mismatch_volume < ratios[1.4] - 1.0
+    assert not tumour_mismatch(0.0, None, o, ratios[1.0])
+    assert tumour_mismatch(0.0, None, o, ratios[1.4])
+    assert tumour_mismatch(0.0, None, o, 1.0 - 2 * o.mismatch_volume)

@@ -1,4 +1,4 @@
-"""Cost terms C2-C8 on hand-computable configurations, Jacobians against finite differences."""
+"""Cost terms C2-C9 on hand-computable configurations, Jacobians against finite differences."""
 
 from __future__ import annotations
 
@@ -285,3 +285,51 @@ def test_tumour_leaving_the_image_is_compared_inside_the_field_of_view_only() ->
     out = terms.slice_tumour(V, F, T, fov=np.array([float(full.points[:, 0].min()) - 0.002,
                                                     0.06]))
     assert out.points.shape == (0, 2) and out.miss >= 0.002 - 1e-4
+
+
+def test_c9_is_the_distance_of_the_profile_to_the_tumour_surface() -> None:
+    # A 10 mm sphere cut by the US plane at d from its centre: the section is the circle of
+    # radius sqrt(R^2 - d^2). A profile of that circle lies on the surface (C9 = 0); the
+    # same profile with the tumour moved by s along the plane normal lies sqrt(r^2 + (d -
+    # s)^2) - R from it, which C7 and C8 (centred, in-plane) do not see while the plane
+    # still cuts the tumour symmetrically.
+    V, F = _box_tumour()
+    c, R = V.mean(0), 0.01
+    xi = xi_from_axis(np.array([-0.008, 0.003, 0.2]), np.array([0.0, 1.0, 0.0]))
+    T = terms.T_cam_us(xi, 0.0, 0.0, T_HEAD_US0)
+    d = float(T[:3, 2] @ (c - T[:3, 3]))
+    prof = terms.slice_tumour(V, F, T).points
+    Q = terms.us_points_cam(prof, T)
+    np.testing.assert_allclose((Q - T[:3, 3]) @ T[:3, 2], 0.0, atol=1e-12)  # in the plane
+    assert terms.c9_profile_surface(Q, V, F) == pytest.approx(0.0, abs=2e-4)
+    r = np.sqrt(R**2 - d**2)
+    for s in (0.002, -0.003):
+        moved = V + s * T[:3, 2]
+        expected = np.sqrt(r**2 + (d - s) ** 2) - R
+        assert terms.c9_profile_surface(Q, moved, F) == pytest.approx(abs(expected), abs=3e-4)
+        r9, _ = terms.c9_residuals(Q, moved, F)
+        assert np.median(r9) == pytest.approx(expected, abs=3e-4)  # signed: > 0 outside
+    assert terms.c9_profile_surface(np.zeros((0, 3)), V, F) == 0.0
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_c9_jacobian_matches_finite_differences(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    V, F = _box_tumour()
+    V = V + rng.normal(0, 5e-4, V.shape)
+    Q = V.mean(0) + rng.normal(0, 0.008, (50, 3))
+    r, J = terms.c9_residuals(Q, V, F)
+    d = rng.normal(size=V.shape) * 1e-9
+    rp, _ = terms.c9_residuals(Q, V + d, F)
+    rm, _ = terms.c9_residuals(Q, V - d, F)
+    # Exact except where the closest feature switches (a measure-zero kink): allow one point.
+    assert np.sum(~np.isclose((rp - rm) / 2, J @ d.ravel(), rtol=1e-4, atol=1e-14)) <= 1
+
+
+def test_enclosed_volume_of_a_sphere() -> None:
+    from algorithms.registration.geometry import enclosed_volume
+
+    v = enclosed_volume(V_LIVER, F_LIVER)
+    assert v == pytest.approx(4 / 3 * np.pi * R_LIVER**3, rel=0.01)
+    assert enclosed_volume(V_LIVER, F_LIVER[:, ::-1]) == pytest.approx(v, rel=1e-12)
