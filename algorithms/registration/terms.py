@@ -461,9 +461,10 @@ def c9_profile_surface(profile_cam: FloatArray, tumour_cam: FloatArray, faces: I
     tumour's surface.
 
     Unlike C7 and C8, which compare the profile with the section inside the plane, C9 also
-    sees how far the plane is from the tumour's centre (a plane off-centre cuts a smaller
-    section, so the profile points lie inside the model), and with several US images at
-    different probe positions (a sweep) the tumour's position across the planes.
+    sees how far the plane is from the tumour's centre: a model tumour farther from the
+    plane than the true one is cut in a smaller section than the profile, whose points then
+    lie outside its surface (nearer: inside). One plane does not tell on which side of it
+    the centre lies.
     """
     if len(profile_cam) == 0:
         return 0.0
