@@ -395,7 +395,7 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
             # Line 7: differential evolution on (xi, theta, e) for C7 + lambda3 C3.
             if prob.has_tumour:
                 xi, theta, e = _de_step(prob, pose, xi, theta, e, o, seed=o.seed + k)
-            # Lines 8-9: Gauss-Newton on D for C1 + l2 C2 + l4 C4 + l5 C5 + l8 C8.
+            # Lines 8-9: Gauss-Newton on D for C1 + l2 C2 + l4 C4 + l5 C5 + l8 C8 (+ l9 C9).
             U_prev = pose.U.copy()
             fns = [fn2, prob.contact_blocks(xi, theta, e, with_tumour=True)]
             if o.lambda9 > 0 and prob.has_tumour:

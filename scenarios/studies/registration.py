@@ -33,7 +33,7 @@ from algorithms.registration.refine import (
     theta_of,
     xi_from_lup,
 )
-from algorithms.registration.terms import T_cam_us
+from algorithms.registration.terms import T_cam_us, us_points_cam
 from scenarios.policies import ContactSweep
 from twin.annotations import AnnotationNoise, RegistrationCase, registration_case
 from twin.config import DeformationPreset, SceneConfig
@@ -156,8 +156,7 @@ def _scores(case: RegistrationCase, model: DeformableModel, res: RefineResult | 
         out["e_err_mm"] = float(abs(res.e - case.gt_e) * 1e3)
         if len(us.profile_px):
             T = T_cam_us(res.xi, res.theta, res.e, us.T_head_us0)
-            p = us.profile_px * us.scale
-            X = np.column_stack([p, np.zeros(len(p))]) @ T[:3, :3].T + T[:3, 3]
+            X = us_points_cam(us.profile_px * us.scale, T)
             out["tre_icp_mm"] = tre_us_contour_mm(X, tum, case.tumour_faces)["tre_mm"]
         out["flags"] = list(res.flags)
         out["volume_ratio"] = res.volume_ratio
