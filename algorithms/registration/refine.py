@@ -110,8 +110,16 @@ class RefineOptions:
         max_penetration: a probe (after line 2.5) deeper than this in the base model ends the
             registration with the base result, flag 'probe_unreliable', m.
         de_prior_sigma: (axis angles rad, tip m, theta rad, e m): the DE adds
-            sum((x - x_init) / sigma)^2 to C7 + lambda3 C3 (a Gaussian prior about the pose
-            of lines 2-4; None: the thesis objective).
+            sum((x - x_init) / sigma)^2 to its objective (a Gaussian prior about the pose
+            of lines 2-4; None: no prior).
+        de_lambda7, de_lambda8, de_lambda9: weights of C7, C8 and C9 (mm) beside lambda3 C3
+            in the DE's objective (line 7). The thesis' is C7 + lambda3 C3 (1, 0, 0). The
+            default is C9 alone: C7 and C8 compare the profile with the plane's section of
+            the model tumour and cost 50 mm when the plane misses it, so they force the
+            plane onto the model tumour even where the true plane misses it (a profile that
+            grazes the tumour; docs); C9, the profile's distance to the model tumour in 3D,
+            is continuous there and sees the offsets along the head axis (e) and across the
+            plane.
         gn_free: what the Gauss-Newton steps (lines 3, 9) move: "all" (rigid placement and
             deformation, as the thesis) or "deform" (the base method's placement is kept).
         lambda9: weight of C9 (not in the thesis: the US profile points to the model tumour's
@@ -148,7 +156,9 @@ class RefineOptions:
     max_penetration: float = 0.010
     de_prior_sigma: tuple[float, float, float, float] | None = (np.radians(1.0), 0.0005,
                                                                 np.radians(2.5), 0.003)
-    de_lambda8: float = 3.0
+    de_lambda7: float = 0.0
+    de_lambda8: float = 0.0
+    de_lambda9: float = 4.0
     lambda9: float = 3.0
     base: BaseOptions = field(default_factory=BaseOptions)
 
@@ -392,7 +402,7 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
         rounds = [prob.costs(pose, xi, theta, e)]
         converged = False
         for k in range(o.max_rounds):
-            # Line 7: differential evolution on (xi, theta, e) for C7 + lambda3 C3.
+            # Line 7: differential evolution on (xi, theta, e) for lambda3 C3 + the US terms.
             if prob.has_tumour:
                 xi, theta, e = _de_step(prob, pose, xi, theta, e, o, seed=o.seed + k)
             # Lines 8-9: Gauss-Newton on D for C1 + l2 C2 + l4 C4 + l5 C5 + l8 C8 (+ l9 C9).
@@ -519,8 +529,9 @@ def _best_theta(prob: _Problem, pose: Pose, xi: FloatArray) -> float:
 
 def _de_step(prob: _Problem, pose: Pose, xi: FloatArray, theta: float, e: float,
              o: RefineOptions, seed: int) -> tuple[FloatArray, float, float]:
-    """Line 7: (xi, theta, e) = argmin C7 (mm) + lambda3 C3 (mean px) + de_lambda8 C8 (mm)
-    + the prior about the current pose, by differential evolution (e within `e_range`)."""
+    """Line 7: (xi, theta, e) = argmin de_lambda7 C7 + lambda3 C3 (mean px) + de_lambda8 C8
+    + de_lambda9 C9 (C7-C9 in mm, at the round's D) + the prior about the current pose, by
+    differential evolution (e within `e_range`)."""
     tum = prob.model.tumour(pose)
     da, dt = o.xi_bounds
     e_lo, e_hi = e_range(prob.probe, prob.fov, o.e_bounds)
@@ -540,8 +551,14 @@ def _de_step(prob: _Problem, pose: Pose, xi: FloatArray, theta: float, e: float,
         c3 = prob.c3_mean_px(x[:5])
         if not np.isfinite(c3):
             return 1e9
-        c7, c8 = prob.c78_mm(tum, x[:5], x[5], x[6])
-        return c7 + o.lambda3 * c3 + o.de_lambda8 * c8 + float(w @ (x - x0) ** 2)
+        cost = o.lambda3 * c3 + float(w @ (x - x0) ** 2)
+        if o.de_lambda7 > 0 or o.de_lambda8 > 0:
+            c7, c8 = prob.c78_mm(tum, x[:5], x[5], x[6])
+            cost += o.de_lambda7 * c7 + o.de_lambda8 * c8
+        if o.de_lambda9 > 0:
+            cost += o.de_lambda9 * 1e3 * terms.c9_profile_surface(
+                prob.profile_cam(x[:5], x[5], x[6]), tum, prob.tfaces)
+        return cost
 
     res = differential_evolution(f, list(zip(lo, hi, strict=True)), x0=x0, maxiter=o.de_maxiter,
                                  popsize=o.de_popsize, seed=seed, polish=False, tol=1e-6)

@@ -148,17 +148,64 @@ def _us_problem(setup, e_true: float, scale: float = 1.0, options: RefineOptions
     return prob, pose, xi
 
 
-def test_c8_in_the_differential_evolution_recovers_the_extrinsic(setup) -> None:
+THESIS_DE = {"de_lambda7": 1.0, "de_lambda8": 0.0, "de_lambda9": 0.0}  # C7 + lambda3 C3
+SECTION_DE = {"de_lambda7": 1.0, "de_lambda8": 3.0, "de_lambda9": 0.0}  # + 3 C8
+
+
+def test_c9_or_c8_in_the_differential_evolution_recovers_the_extrinsic(setup) -> None:
     from algorithms.registration.refine import _de_step
 
-    o = RefineOptions(de_maxiter=15)
-    prob, pose, xi = _us_problem(setup, 0.002, options=o)
-    _, _, e = _de_step(prob, pose, xi, 0.0, 0.0, o, seed=0)
-    assert abs(e - 0.002) < 5e-4
+    prob, pose, xi = _us_problem(setup, 0.002)
+    for terms_ in ({}, SECTION_DE):
+        _, _, e = _de_step(prob, pose, xi, 0.0, 0.0, RefineOptions(de_maxiter=15, **terms_),
+                           seed=0)
+        assert abs(e - 0.002) < 5e-4
     # The thesis objective (C7 + lambda3 C3) does not see e: C7 is centred in the plane.
-    o7 = RefineOptions(de_maxiter=15, de_lambda8=0.0)
+    o7 = RefineOptions(de_maxiter=15, **THESIS_DE)
     _, _, e7 = _de_step(prob, pose, xi, 0.0, 0.0, o7, seed=0)
     assert abs(e7 - 0.002) > 1e-3
+
+
+def test_c9_in_the_differential_evolution_corrects_a_biased_theta_more_than_c8(setup) -> None:
+    # The demo's case in small: the US image cuts the true tumour 5 mm deep, the model tumour
+    # lies 2 mm deeper in the image, and the DE starts from theta 8 deg off (C6's bias there).
+    # C8 (in-plane centroids) is met by turning the plane to where the model tumour's section
+    # lies; C9 (the profile's 3D distance to the model tumour) turns it back nearer the truth.
+    from algorithms.registration.refine import _de_step
+
+    model, ann, _, _ = setup
+    rest = model.rest_pose(T_NOMINAL)
+    tum = model.tumour(rest)
+    c = tum.mean(0)
+    axis = np.array([1.0, 0.0, 0.0])
+    R = head_pose(xi_from_axis(np.zeros(3), axis), 0.0)[:3, :3]
+    xi = xi_from_axis(c - R @ np.array([0.015, 0.0, -0.012]), axis)  # plane through c
+    T = terms.T_cam_us(xi, 0.0, 0.0, T_HEAD_US0)
+    n, v = T[:3, 2], T[:3, 1]
+    cut = float(((c - tum) @ n).max()) - 0.005  # the true tumour's offset across the plane
+
+    def shifted(offset: np.ndarray):
+        T_s = T_NOMINAL.copy()
+        T_s[:3, 3] += offset
+        return model.rest_pose(T_s)
+
+    sl = terms.slice_tumour(model.tumour(shifted(cut * n)), model.preop.tumour_faces, T)
+    d = sl.points - sl.points.mean(0)
+    outline = sl.points[np.argsort(np.arctan2(d[:, 1], d[:, 0]))]
+    scale_px = np.array([1e-4, 1e-4])
+    us = UltrasoundObservation(outline / scale_px, scale_px, T_HEAD_US0)
+    contour = silhouette_contour(xi[2:], axis, 0.005, 0.030, K).outline
+    pose = shifted(cut * n + 0.002 * v)
+
+    def profile_off_mm(terms_: dict) -> float:
+        """Mean distance of the profile placed at the DE's pose from its true place, mm."""
+        o = RefineOptions(de_maxiter=15, **terms_)
+        prob = _Problem(model, ann, K, contour, us, ProbeModel(), o)
+        x, th, e = _de_step(prob, pose, xi, np.radians(8.0), 0.0, o, seed=0)
+        moved = prob.profile_cam(x, th, e) - prob.profile_cam(xi, 0.0, 0.0)
+        return 1e3 * float(np.linalg.norm(moved, axis=1).mean())
+
+    assert profile_off_mm({}) < 2.0 < profile_off_mm(SECTION_DE)
 
 
 def test_a_grown_tumour_is_flagged_by_its_depth_extent(setup) -> None:
