@@ -14,7 +14,6 @@ from numpy.typing import NDArray
 
 from algorithms.lup.hemisphere import cap_residuals, fit_hemisphere_npt
 from algorithms.lup.lines import fit_line_tls, interpretation_normal
-from algorithms.lup.occlusion import trim_occluded_back
 from algorithms.lup.refine import cross
 from algorithms.lup.result import Label, LupOptions
 
@@ -157,8 +156,6 @@ def reclassify_codes(P: FloatArray, hom: FloatArray, rays: FloatArray, K: FloatA
     cap when it lies beyond the projected tangency point tip + r m (towards the tip), else to
     the line; the lines (TLS), the hemisphere (Eq. 3.5) and the axis are then refitted. With
     the back sphere's centre `back` known, points behind its tangency points go to 'back'.
-    A line's back points that run inside it (an occlusion edge, `trim_occluded_back`) are
-    left out ('outlier') when `o.occlusion_tolerance_px` > 0.
     """
     thr = max(o.line_threshold_px, o.cap_threshold_px)
     l_plus, l_minus = (lines[0], lines[1]) if first_is_plus else (lines[1], lines[0])
@@ -198,12 +195,6 @@ def reclassify_codes(P: FloatArray, hom: FloatArray, rays: FloatArray, K: FloatA
             cap = free & beyond & (res_c <= thr)
         lp = base & near_plus & (res_p <= thr)
         lm = base & ~near_plus & (res_m <= thr)
-        if o.occlusion_tolerance_px > 0:
-            ahead = np.array([h0, h1]) / math.hypot(h0, h1)
-            lp = trim_occluded_back(P, lp, l_plus, ahead, o.occlusion_tolerance_px,
-                                    o.min_line_inliers)
-            lm = trim_occluded_back(P, lm, l_minus, ahead, o.occlusion_tolerance_px,
-                                    o.min_line_inliers)
         if (min(np.count_nonzero(lp), np.count_nonzero(lm)) < o.min_line_inliers
                 or np.count_nonzero(cap) < o.min_cap_inliers):
             return None

@@ -51,9 +51,6 @@ class LupOptions:
             distance between the lines' tangency points (smaller: cap outside the image).
         reclassify_rounds: rounds of splitting line and cap points at the tangency points and
             refitting (0: the thesis' classification by consensus sets only).
-        occlusion_tolerance_px: in each re-classification round, a line's points are cut where,
-            towards the back, they run deeper than this inside the line through the cap-side
-            ones (an occlusion edge, see `algorithms.lup.occlusion`); 0: never cut.
         ransac_confidence: adaptive-stop confidence of every RANSAC stage.
         max_ransac_iterations: most minimal samples per RANSAC stage.
         refine: run the nonlinear full-silhouette refinement after the thesis pipeline.
@@ -78,7 +75,6 @@ class LupOptions:
     min_cap_inliers: int = 5
     min_cap_coverage: float = 0.5
     reclassify_rounds: int = 1
-    occlusion_tolerance_px: float = 1.0
     ransac_confidence: float = 0.999
     max_ransac_iterations: int = 1000
     refine: bool = True
@@ -93,8 +89,6 @@ class LupOptions:
                 raise ValueError(f"{name} must be positive")
         if self.contour_step < 1 or self.min_line_inliers < 2 or self.min_cap_inliers < 2:
             raise ValueError("contour_step >= 1, min_line_inliers >= 2, min_cap_inliers >= 2")
-        if not self.occlusion_tolerance_px >= 0:
-            raise ValueError("occlusion_tolerance_px must be >= 0")
         if not 0.0 < self.ransac_confidence < 1.0:
             raise ValueError("ransac_confidence must be in (0, 1)")
 
