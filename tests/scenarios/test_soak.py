@@ -16,9 +16,11 @@ ONE = ("lustwin/FindTumour-v0",)
 
 
 def test_resident_memory_is_read_from_proc():
+    # 256 MB, touched: other memory freed meanwhile (a worker's earlier tests) may offset
+    # part of the growth, so only half of it is asserted.
     before = resident_mb()
-    block = np.ones(64 * 2**20 // 8)  # 64 MB, touched
-    assert resident_mb() - before > 50
+    block = np.ones(256 * 2**20 // 8)
+    assert resident_mb() - before > 128
     del block
 
 
