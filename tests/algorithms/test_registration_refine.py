@@ -123,6 +123,25 @@ def test_a_probe_pose_that_does_not_fit_its_contour_is_not_used(setup) -> None:
     np.testing.assert_array_equal(res.pose.U, res.base_pose.U)
 
 
+AXIS_X = np.array([1.0, 0.0, 0.0])
+
+
+def _probe_through(c: np.ndarray) -> np.ndarray:
+    """xi of a probe along the camera's x whose US plane (theta = 0, e = 0) passes through c,
+    10 mm deep (the head's x, the transducer's depth, and z, its axis, span the plane)."""
+    R = head_pose(xi_from_axis(np.zeros(3), AXIS_X), 0.0)[:3, :3]
+    return xi_from_axis(c - R @ np.array([0.005 + 0.010, 0.0, -0.012]), AXIS_X)
+
+
+def _observation(sl: terms.TumourSlice) -> UltrasoundObservation:
+    """The US observation of a section: its samples in order around it, as the outline of a
+    US mask is, at 0.1 mm per pixel."""
+    d = sl.points - sl.points.mean(0)
+    outline = sl.points[np.argsort(np.arctan2(d[:, 1], d[:, 0]))]
+    scale_px = np.array([1e-4, 1e-4])
+    return UltrasoundObservation(outline / scale_px, scale_px, T_HEAD_US0)
+
+
 def _us_problem(setup, e_true: float, scale: float = 1.0, options: RefineOptions | None = None):
     """A probe whose US plane cuts the model tumour 10 mm deep; the US profile is the section
     of the (optionally scaled) tumour by the plane placed with the true extrinsic e_true."""
@@ -130,20 +149,12 @@ def _us_problem(setup, e_true: float, scale: float = 1.0, options: RefineOptions
     pose = model.rest_pose(T_NOMINAL)
     tum = model.tumour(pose)
     c = tum.mean(0)
-    axis = np.array([1.0, 0.0, 0.0])
-    R = head_pose(xi_from_axis(np.zeros(3), axis), 0.0)[:3, :3]
-    # the head's x (transducer, depth) and z (axis) span the US plane, which passes through c
-    tip = c - R @ np.array([0.005 + 0.010, 0.0, -0.012])
-    xi = xi_from_axis(tip, axis)
+    xi = _probe_through(c)
     big = c + scale * (tum - c)
     sl = terms.slice_tumour(big, model.preop.tumour_faces, terms.T_cam_us(xi, 0.0, e_true,
                                                                            T_HEAD_US0))
-    # The section's samples in order around it, as the outline of a US mask is.
-    d = sl.points - sl.points.mean(0)
-    outline = sl.points[np.argsort(np.arctan2(d[:, 1], d[:, 0]))]
-    scale_px = np.array([1e-4, 1e-4])
-    us = UltrasoundObservation(outline / scale_px, scale_px, T_HEAD_US0)
-    contour = silhouette_contour(tip, axis, 0.005, 0.030, K).outline
+    us = _observation(sl)
+    contour = silhouette_contour(xi[2:], AXIS_X, 0.005, 0.030, K).outline
     prob = _Problem(model, ann, K, contour, us, ProbeModel(), options or RefineOptions())
     return prob, pose, xi
 
@@ -177,9 +188,7 @@ def test_c9_in_the_differential_evolution_corrects_a_biased_theta_more_than_c8(s
     rest = model.rest_pose(T_NOMINAL)
     tum = model.tumour(rest)
     c = tum.mean(0)
-    axis = np.array([1.0, 0.0, 0.0])
-    R = head_pose(xi_from_axis(np.zeros(3), axis), 0.0)[:3, :3]
-    xi = xi_from_axis(c - R @ np.array([0.015, 0.0, -0.012]), axis)  # plane through c
+    xi = _probe_through(c)
     T = terms.T_cam_us(xi, 0.0, 0.0, T_HEAD_US0)
     n, v = T[:3, 2], T[:3, 1]
     cut = float(((c - tum) @ n).max()) - 0.005  # the true tumour's offset across the plane
@@ -190,11 +199,8 @@ def test_c9_in_the_differential_evolution_corrects_a_biased_theta_more_than_c8(s
         return model.rest_pose(T_s)
 
     sl = terms.slice_tumour(model.tumour(shifted(cut * n)), model.preop.tumour_faces, T)
-    d = sl.points - sl.points.mean(0)
-    outline = sl.points[np.argsort(np.arctan2(d[:, 1], d[:, 0]))]
-    scale_px = np.array([1e-4, 1e-4])
-    us = UltrasoundObservation(outline / scale_px, scale_px, T_HEAD_US0)
-    contour = silhouette_contour(xi[2:], axis, 0.005, 0.030, K).outline
+    us = _observation(sl)
+    contour = silhouette_contour(xi[2:], AXIS_X, 0.005, 0.030, K).outline
     pose = shifted(cut * n + 0.002 * v)
 
     def profile_off_mm(terms_: dict) -> float:
