@@ -60,19 +60,6 @@ def _edge_distance(mask: np.ndarray) -> np.ndarray:
     return s
 
 
-def _silhouette_lines(c: np.ndarray, h: np.ndarray, r: float) -> np.ndarray:
-    """(2, 3) normals of the planes through the camera tangent to the cylinder of radius r
-    about the axis through c (cam, m) along h, oriented so that the axis is on the + side."""
-    c_perp = c - (c @ h) * h
-    rho = float(np.linalg.norm(c_perp))
-    if rho <= r:
-        return np.zeros((0, 3))
-    u = c_perp / rho
-    w = np.cross(h, u)
-    a, b = r / rho, math.sqrt(1.0 - (r / rho) ** 2)
-    return np.array([a * u + b * w, a * u - b * w])
-
-
 def _line_shift(p_u: np.ndarray, m: np.ndarray, m_new: np.ndarray, K: np.ndarray
                 ) -> np.ndarray:
     """Outward shift (N,) of each undistorted pixel (N, 2) when the planes m (P, 3) become
@@ -125,19 +112,17 @@ def noisy_masks(mask_head: np.ndarray, mask_shaft: np.ndarray | None, T_cam_head
     """
     import cv2
 
+    from algorithms.lup.contour import undistort_pixels
     from algorithms.lup.noise import perturb_plane_normals, tip_pixel_offsets
+    from algorithms.spherocylinder import project_points, tangent_plane_normals
 
     def undistort(px: np.ndarray) -> np.ndarray:
-        if dist is None or not np.any(dist):
-            return px
-        return cv2.undistortPoints(px.reshape(-1, 1, 2), K, dist, P=K).reshape(-1, 2)
-
-    def project(X: np.ndarray) -> np.ndarray:
-        x = K @ X
-        return x[:2] / x[2]
+        return undistort_pixels(px, K, dist)
 
     def lines_only(T: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
-        m = _silhouette_lines(T[:3, 3], T[:3, 2], radius)
+        planes = tangent_plane_normals(T[:3, 3], T[:3, 2], radius)
+        # Oriented so that the axis is on the + side: (-m-, -m+).
+        m = np.zeros((0, 3)) if planes is None else -np.array(planes[::-1])
         m_new = perturb_plane_normals(m, noise, rng)
 
         def shift(px: np.ndarray) -> np.ndarray:
@@ -148,8 +133,8 @@ def noisy_masks(mask_head: np.ndarray, mask_shaft: np.ndarray | None, T_cam_head
 
     head_lines = lines_only(T_cam_head)
     c = T_cam_head[:3, 3]
-    tip_px = project(c)
-    axis_px = tip_px - project(c - 0.01 * T_cam_head[:3, 2])
+    tip_px, back_px = project_points(np.array([c, c - 0.01 * T_cam_head[:3, 2]]), K)
+    axis_px = tip_px - back_px
     axis_px /= max(float(np.linalg.norm(axis_px)), 1e-12)
 
     def head_shift(px: np.ndarray) -> np.ndarray:
