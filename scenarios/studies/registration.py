@@ -84,6 +84,8 @@ US_N_U = 220
 def us_geometry(e: float = 0.0) -> UltrasoundGeometry:
     """The study's ultrasound geometry with the true extrinsic `e` (m)."""
     return UltrasoundGeometry(width=US_WIDTH, n_u=US_N_U, extrinsic_e=e)
+
+
 QUICK = ("p0_pneumo", "p0_far_off")
 
 
