@@ -180,6 +180,7 @@ class RegistrationCase:
         K (3, 3), dist (5,), image_size (w, h).
         silhouette, falciform, ridge: annotated image polylines, lists of (N, 2).
         mask_head: (H, W) bool probe-head mask of the rendered (distorted) image.
+        mask_shaft: (H, W) bool probe-shaft mask of the same image (its sixth DoF, LUP*).
         us_profile_px: (P, 2) tumour contour of the US tumour mask, (u, v) px; empty when the
             US image shows no tumour. us_scale: (2,) m/px.
         T_head_us0: (4, 4) nominal us -> head with e = 0.
@@ -222,6 +223,7 @@ class RegistrationCase:
     gt_e: float
     gt_landmarks: dict[str, np.ndarray]
     us_image_size: tuple[int, int] = (256, 384)
+    mask_shaft: np.ndarray | None = None
 
 
 def tumour_profile(mask: np.ndarray) -> np.ndarray:
@@ -293,4 +295,5 @@ def registration_case(twin: Twin, frame: LaparoscopeFrame, us: UltrasoundFrame, 
         gt_tumour_vertices=apply_T(T_cam_world, twin.tumours_world()[tumour]),
         gt_T_cam_head=twin.T_cam_head(), gt_e=float(g.extrinsic_e),
         gt_landmarks=marks_cam, us_image_size=(g.n_u, g.n_v),
+        mask_shaft=frame.mask_shaft.copy(),
     )

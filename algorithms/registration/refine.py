@@ -340,8 +340,8 @@ class _Problem:
 def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
              T_cam_preop_init: FloatArray, probe_contour: FloatArray, xi0: FloatArray,
              us: UltrasoundObservation, probe: ProbeModel | None = None,
-             options: RefineOptions | None = None, base: BaseResult | None = None
-             ) -> RefineResult:
+             options: RefineOptions | None = None, base: BaseResult | None = None,
+             theta0: float | None = None) -> RefineResult:
     """Algorithm 5 from the base method's inputs plus the probe and the ultrasound.
 
     Args:
@@ -352,6 +352,10 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
         us: the ultrasound tumour annotation. probe: geometry. options: RefineOptions
             (max_rounds = 0 stops after the initialisation, lines 1-4: "base + contact").
         base: a result of `reg_prp_to_lap` for these inputs, to skip line 1.
+        theta0: the sixth DoF from the probe's shaft (LUP*, thesis 4.3.1: with lever l2 at
+            rest the imaging plane contains the head and shaft axes), with xi0 the LUP*
+            pose; None: theta from C6 (line 4). With it, line 2.5 is skipped (the shaft
+            already fixes LUP's two-fold ambiguity) and line 4 keeps theta0.
 
     Returns:
         RefineResult with the costs of each term per round and the flags.
@@ -378,14 +382,14 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
         # of the head about m = tip x h with a depth change images the same contour); the
         # pose where the probe touches the liver model (at the contact margin) is kept.
         if not prob.c3_mean_px(xi) <= o.max_c3_px:
-            theta = _best_theta(prob, pose, xi)
+            theta = _best_theta(prob, pose, xi) if theta0 is None else float(theta0)
             return RefineResult(True, "", [*flags, "probe_unreliable"], pose, xi, theta, 0.0,
                                 model.tumour(pose), [prob.costs(pose, xi, theta, 0.0)],
                                 base.pose, np.asarray(xi0, dtype=np.float64).copy(),
                                 time.perf_counter() - t0, hist)
-        if o.lup_tilts_deg > 0:
+        if o.lup_tilts_deg > 0 and theta0 is None:
             xi = _lup_branch(prob, pose, xi, o)
-        theta = _best_theta(prob, pose, xi)
+        theta = _best_theta(prob, pose, xi) if theta0 is None else float(theta0)
         if not -_contact_mm(prob, pose, xi, theta) <= 1e3 * o.max_penetration:
             # The probe lies deeper in the base model than any indentation: the probe pose
             # (or the base model under it) is wrong, and the contact terms cannot say which.
@@ -397,8 +401,8 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
         fn = prob.combined(fn2, prob.contact_blocks(xi, theta, 0.0, with_tumour=False))
         pose, hist = levenberg_marquardt(model, pose, fn, w1=w1, free=o.gn_free,
                                          max_iter=o.gn_iterations, history=hist)
-        # Line 4: theta from the transducer-liver orientation C6, e = 0.
-        theta, e = _best_theta(prob, pose, xi), 0.0
+        # Line 4: theta from the transducer-liver orientation C6 (or the shaft's), e = 0.
+        theta, e = _best_theta(prob, pose, xi) if theta0 is None else float(theta0), 0.0
         rounds = [prob.costs(pose, xi, theta, e)]
         converged = False
         for k in range(o.max_rounds):

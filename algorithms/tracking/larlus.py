@@ -51,6 +51,9 @@ class LarlusOptions:
             continuous when the lever passes through zero bend, where h x s flips).
         min_bend_deg: smallest angle between head and shaft axes; below it h x s is noise and
             the sixth DoF is unobservable from the shaft.
+        max_bend_deg: largest angle between head and shaft axes the lever can make (the
+            twin's l1 range is +-63 deg); a larger one says the head pose or the shaft lines
+            are wrong (default 180: no limit).
         head_length: articulation-to-tip distance, m (locates the shaft axis at the
             articulation for the shaft's interpretation plane).
         refine_with_shaft: refine LUP's tip and axis so that the articulation
@@ -64,6 +67,7 @@ class LarlusOptions:
     side: TransducerSide = TransducerSide.CONVEX
     follow_previous: bool = True
     min_bend_deg: float = 5.0
+    max_bend_deg: float = 180.0
     head_length: float = 0.030
     refine_with_shaft: bool = True
     radius: float = 0.005
@@ -72,6 +76,8 @@ class LarlusOptions:
     def __post_init__(self) -> None:
         if not 0.0 <= self.min_bend_deg < 90.0 or not self.head_length > 0:
             raise ValueError("min_bend_deg in [0, 90) and head_length > 0")
+        if not self.min_bend_deg < self.max_bend_deg <= 180.0:
+            raise ValueError("max_bend_deg in (min_bend_deg, 180]")
 
 
 def _nan(*shape: int) -> FloatArray:
@@ -260,7 +266,8 @@ def larlus_pose(lup: LupResult, shaft: ShaftLines, K: FloatArray,
         options: LarlusOptions. prev_normal: optional (3,) previous imaging-plane normal.
 
     Returns:
-        SixDofEstimate; ok=False with 'head: <reason>', 'shaft: <reason>' or 'shaft_straight'.
+        SixDofEstimate; ok=False with 'head: <reason>', 'shaft: <reason>', 'shaft_straight'
+        or 'bend_beyond_lever'.
     """
     o = options or LarlusOptions()
     if not lup.ok:
@@ -276,6 +283,8 @@ def larlus_pose(lup: LupResult, shaft: ShaftLines, K: FloatArray,
     n, bend = plane_normal_from_shaft(h, s, o.side, prev_normal if o.follow_previous else None)
     if not bend >= math.radians(o.min_bend_deg):
         return SixDofEstimate(False, "shaft_straight", bend=bend)
+    if bend > math.radians(o.max_bend_deg):
+        return SixDofEstimate(False, "bend_beyond_lever", bend=bend)
     R = rotation_from_axis_normal(h, n)
     sign = 1.0 if float(n @ cross3(h, s)) > 0 else -1.0
     m, v = axis_frame(tip, h)

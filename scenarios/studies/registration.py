@@ -22,6 +22,7 @@ from scipy.spatial.transform import Rotation
 from algorithms.ar import render_tumour_overlay
 from algorithms.lup import LupResult, estimate_pose
 from algorithms.registration.base import BaseResult, ImageAnnotations, reg_prp_to_lap
+from algorithms.registration.geometry import xi_theta_from_pose
 from algorithms.registration.metrics import landmark_error_px, tre_us_contour_mm, true_tre_mm
 from algorithms.registration.model import DeformableModel, PreopModel
 from algorithms.registration.refine import (
@@ -34,9 +35,12 @@ from algorithms.registration.refine import (
     xi_from_lup,
 )
 from algorithms.registration.terms import T_cam_us, us_points_cam
+from algorithms.tracking.larlus import LarlusOptions, SixDofEstimate, larlus_pose
+from algorithms.tracking.shaft import fit_shaft_lines
 from scenarios.policies import ContactSweep
 from twin.annotations import AnnotationNoise, RegistrationCase, registration_case
 from twin.config import DeformationPreset, SceneConfig
+from twin.mjcf import PROBE_RANGES
 from twin.render import LaparoscopeRenderer
 from twin.sim import LaparoscopeCommand, Twin
 from twin.ultrasound.geometry import UltrasoundGeometry
@@ -165,9 +169,23 @@ def _scores(case: RegistrationCase, model: DeformableModel, res: RefineResult | 
     return out
 
 
+def shaft_pose(case: RegistrationCase, lup: LupResult) -> SixDofEstimate:
+    """LUP* (thesis 4.3.1) on the case's probe image: LUP's head pose refined so that the
+    articulation lies on the shaft's axis, and the sixth DoF from the plane of head and shaft
+    (lever l2 at rest). A head-shaft bend beyond the twin's lever l1 range is refused."""
+    if case.mask_shaft is None:
+        return SixDofEstimate(False, "shaft: no_shaft_mask")
+    shaft = fit_shaft_lines(case.mask_shaft, case.K, case.dist, occluder=case.mask_head)
+    o = LarlusOptions(radius=case.probe_radius, head_length=case.head_length,
+                      max_bend_deg=float(np.degrees(PROBE_RANGES["probe_lever_l1"][1])))
+    return larlus_pose(lup, shaft, case.K, o)
+
+
 @dataclass
 class Registration:
-    """The three registrations of one case (Algorithm 5 line 1, lines 1-4, all of it)."""
+    """The registrations of one case: Algorithm 5 line 1 (base), lines 1-4 (contact), all
+    of it (full), and all of it with the probe's 6-DoF pose from LUP* instead of LUP + C6
+    (shaft; None when not asked for or when LUP* gives no pose, see `sixdof`)."""
 
     model: DeformableModel
     ann: ImageAnnotations
@@ -176,6 +194,8 @@ class Registration:
     base: BaseResult
     contact: RefineResult | None = None
     full: RefineResult | None = None
+    sixdof: SixDofEstimate | None = None
+    shaft: RefineResult | None = None
 
     @property
     def reason(self) -> str:
@@ -184,11 +204,13 @@ class Registration:
 
 
 def register_case(case: RegistrationCase, T0: np.ndarray, seed: int,
-                  full: bool = True, options: RefineOptions | None = None) -> Registration:
+                  full: bool = True, options: RefineOptions | None = None,
+                  shaft: bool = False) -> Registration:
     """Register `case` from the initial placement `T0` (camera <- preop): the base method,
     then (when LUP and the base succeed) lines 1-4, then, if `full`, Algorithm 5
     (`options`: its settings, default `RefineOptions(seed=seed)`; lines 1-4 use the same
-    with max_rounds = 0)."""
+    with max_rounds = 0), and, if `shaft` too, Algorithm 5 from the LUP* pose (`shaft_pose`:
+    xi and theta from the head and the shaft, line 2.5 and C6's theta not used)."""
     pre = PreopModel(case.liver_vertices, case.liver_faces, case.tet_nodes, case.tets,
                      case.tumour_vertices, case.tumour_faces, case.landmarks)
     model = DeformableModel(pre)
@@ -207,18 +229,29 @@ def register_case(case: RegistrationCase, T0: np.ndarray, seed: int,
     reg.contact = register(*args, options=replace(o, max_rounds=0), base=reg.base)
     if full:
         reg.full = register(*args, options=o, base=reg.base)
+    if full and shaft:
+        reg.sixdof = shaft_pose(case, lup)
+        if reg.sixdof.ok:
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = reg.sixdof.R, reg.sixdof.tip
+            xi, theta = xi_theta_from_pose(T)
+            reg.shaft = register(*args[:5], xi, *args[6:], options=o, base=reg.base,
+                                 theta0=theta)
+        else:
+            reg.shaft = reg.full
     return reg
 
 
 def run_case(spec: CaseSpec, seed: int, out: Path) -> dict:
-    """Make one case, register it three ways, score, write its AR image."""
+    """Make one case, register it four ways (`register_case` with shaft), score, write its
+    AR image."""
     t0 = time.perf_counter()
     case, rgb = make_case(spec, seed)
     t_case = time.perf_counter() - t0
     T0 = _perturbed(case.T_cam_preop_nominal, spec,
                     np.random.default_rng(np.random.SeedSequence([seed, 7, len(spec.name)])))
     t1 = time.perf_counter()
-    reg = register_case(case, T0, seed)
+    reg = register_case(case, T0, seed, shaft=True)
     model, ann, us, base = reg.model, reg.ann, reg.us, reg.base
     row: dict = {"case": spec.name, "evolution": spec.evolution, "lup_ok": reg.lup.ok,
                  "us_tumour": bool(len(case.us_profile_px)), "case_seconds": t_case,
@@ -232,6 +265,9 @@ def run_case(spec: CaseSpec, seed: int, out: Path) -> dict:
     row["contact"] = _scores(case, model, reg.contact, reg.contact.pose, ann, us)
     row["all"] = {**_scores(case, model, full, full.pose, ann, us),
                   "rounds": full.rounds, "show_ar": full.show_ar}
+    row["shaft"] = {**_scores(case, model, reg.shaft, reg.shaft.pose, ann, us),
+                    "show_ar": reg.shaft.show_ar, "seconds": reg.shaft.seconds,
+                    "lup_star": reg.sixdof.reason or "used"}
     row["seconds"] = time.perf_counter() - t1
     row["all"]["seconds"] = full.seconds
     colour = (60, 220, 60) if full.show_ar else (220, 60, 60)
@@ -277,6 +313,16 @@ def format_table(rows: list[dict]) -> str:
     lines.append("theta (deg)".ljust(12) + th + f"{mean('all', 'theta_err_deg'):10.1f}")
     lines.append("e (mm)".ljust(12) + "".join(f"{r['all']['e_err_mm']:14.2f}" for r in ok)
                  + f"{mean('all', 'e_err_mm'):10.2f}")
+    if ok and all("shaft" in r for r in ok):
+        # Algorithm 5 from LUP*'s 6-DoF pose (head + shaft) instead of LUP + line 2.5 + C6.
+        lines.append("+ All LUP*".ljust(12) + "".join(
+            _pct(r["base"]["centroid_mm"], r["shaft"]["centroid_mm"]).rjust(14) for r in ok)
+            + _pct(mean("base"), mean("shaft")).rjust(10))
+        for label, f, fmt in (("LUP* (mm)", "centroid_mm", ".2f"),
+                              ("theta LUP*", "theta_err_deg", ".1f"),
+                              ("e LUP* (mm)", "e_err_mm", ".2f")):
+            lines.append(label.ljust(12) + "".join(f"{r['shaft'][f]:14{fmt}}" for r in ok)
+                         + f"{mean('shaft', f):10{fmt}}")
     if all("gt_e_mm" in r for r in ok):
         lines.append("true e (mm)".ljust(12) + "".join(f"{r['gt_e_mm']:14.2f}" for r in ok))
     lines.append("flags".ljust(12) + "".join(
@@ -285,7 +331,8 @@ def format_table(rows: list[dict]) -> str:
     lines.append("time (s)".ljust(12)
                  + "".join(f"{r['all'].get('seconds', r['seconds']):14.1f}" for r in ok))
     lines.append("* mean over the cases without tumour evolution and with the tumour in the US "
-                 "image; TRE = true centroid distance; time = one full registration (Algorithm 5)")
+                 "image; TRE = true centroid distance; time = one full registration (Algorithm 5);"
+                 " LUP*: the probe's pose from head and shaft (else as All)")
     return "\n".join(lines)
 
 
@@ -307,19 +354,21 @@ def study_registration(out: Path, quick: bool = False, seed: int = 0) -> dict:
     rows = [run_case(s, seed, out) for s in specs]
     good = [r for r in rows if "all" in r and _in_mean(r)]
     mean = {}
-    for key in ("base", "contact", "all"):
+    for key in ("base", "contact", "all", "shaft"):
         for f in ("centroid_mm", "surface_mm", "theta_err_deg", "e_err_mm", "tre_icp_mm"):
-            v = [r[key][f] for r in good if f in r[key]]
+            v = [r[key][f] for r in good if key in r and f in r[key]]
             if v:
                 mean[f"{key}_{f}"] = float(np.mean(v))
     if good:
         mean["seconds"] = float(np.mean([r["seconds"] for r in good]))
         mean["nominal_e_err_mm"] = float(np.mean([abs(r["gt_e_mm"]) for r in good]))
         # theta and e of the cases whose probe pose was used (not flagged probe_unreliable)
-        used = [r for r in good if "probe_unreliable" not in r["all"].get("flags", [])]
-        for f in ("theta_err_deg", "e_err_mm"):
-            if used:
-                mean[f"all_{f}_probe_used"] = float(np.mean([r["all"][f] for r in used]))
+        for key in ("all", "shaft"):
+            used = [r for r in good if key in r
+                    and "probe_unreliable" not in r[key].get("flags", [])]
+            for f in ("theta_err_deg", "e_err_mm"):
+                if used:
+                    mean[f"{key}_{f}_probe_used"] = float(np.mean([r[key][f] for r in used]))
     table = format_table(rows)
     result = {"cases": rows, "mean": mean, "table": table, "seed": seed, "quick": quick}
     (out / "registration_study.json").write_text(json.dumps(result, indent=2, default=float))

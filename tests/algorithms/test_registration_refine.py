@@ -240,6 +240,21 @@ def test_without_the_refinement_loop_no_tumour_mismatch_is_claimed(setup) -> Non
     assert tumour_mismatch(res.rounds[-1]["C7"], res.depth_ratio, o)
 
 
+def test_a_theta_from_the_shaft_replaces_c6_and_the_lup_branch(setup) -> None:
+    model, ann, xi, contour = setup
+    us = UltrasoundObservation(np.zeros((0, 2)), np.array([1e-4, 1e-4]), T_HEAD_US0)
+    o = RefineOptions(max_rounds=0, lup_tilts_deg=12.0, contact_gap=0.004,
+                      base=BaseOptions(rigid_iterations=5, deform_iterations=3))
+    c6 = register(model, ann, K, T_NOMINAL, contour, xi, us, ProbeModel(), o)
+    given = c6.theta + 0.3
+    res = register(model, ann, K, T_NOMINAL, contour, xi, us, ProbeModel(), o, theta0=given)
+    assert res.ok and res.theta == pytest.approx(given)
+    assert not np.allclose(c6.xi, xi)  # line 2.5 moves LUP's pose ...
+    np.testing.assert_array_equal(res.xi, xi)  # ... and is left out with LUP*'s
+    # C6 is still reported, and it is worse away from its own minimum.
+    assert res.rounds[-1]["C6"] > c6.rounds[-1]["C6"]
+
+
 def test_c4_tolerates_an_indentation_up_to_indent_tol(setup) -> None:
     model, ann, xi, contour = setup
     pose = model.rest_pose(T_NOMINAL)

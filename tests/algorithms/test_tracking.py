@@ -146,6 +146,19 @@ def test_shaft_failures_are_named() -> None:
     assert larlus_pose(lup, fit_shaft_lines(None, K), K).reason == "shaft: no_shaft_mask"
 
 
+def test_a_bend_beyond_the_lever_is_refused() -> None:
+    T = _random_head(np.random.default_rng(3))
+    head, shaft = probe_masks(T, -0.6, K, None, SIZE)  # l1 = -0.6 rad: a 34 deg bend
+    lup = estimate_pose(head, K, None, 0.005)
+    sh = fit_shaft_lines(shaft, K, occluder=head)
+    est = larlus_pose(lup, sh, K, LarlusOptions(max_bend_deg=63.0))
+    assert est.ok and 20.0 < math.degrees(est.bend) < 50.0
+    est = larlus_pose(lup, sh, K, LarlusOptions(max_bend_deg=20.0))
+    assert not est.ok and est.reason == "bend_beyond_lever" and est.bend > math.radians(20.0)
+    with pytest.raises(ValueError, match="max_bend_deg"):
+        LarlusOptions(min_bend_deg=10.0, max_bend_deg=10.0)
+
+
 def _noisy_sequence(rng: np.random.Generator, num: int, sd_depth: float, sd_alpha: float,
                     sd_theta: float) -> tuple[np.ndarray, list[SixDofEstimate], np.ndarray]:
     T, ts = sweep_trajectory(num, rng)

@@ -24,6 +24,12 @@ def test_table_gives_changes_from_the_base_and_excludes_evolution_from_the_mean(
     assert lines[1].split()[-1] == "15.00"  # the mean base TRE of a and b only
     assert lines[2].split()[2:] == ["-20%", "+0%", "+200%", "-7%"]  # "+ Contact" is 2 words
     assert lines[3].split()[2:] == ["-50%", "-50%", "+200%", "-50%"]
+    assert not any("LUP*" in line for line in lines[:-1])
+    for r, full in zip(rows[:3], (4.0, 16.0, 10.0)):
+        r["shaft"] = {"centroid_mm": full, "theta_err_deg": 1.0, "e_err_mm": 0.5}
+    lines = format_table(rows).splitlines()
+    row = next(line for line in lines if line.startswith("+ All LUP*"))
+    assert row.split()[3:] == ["-60%", "-20%", "+0%", "-33%"]
 
 
 def test_cases_cover_the_issue_and_perturbation_has_the_asked_size() -> None:
