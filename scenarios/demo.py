@@ -69,7 +69,7 @@ def _register(twin: Twin, frame, us: UltrasoundFrame, seed: int, full: bool) -> 
     reg = register_case(case, case.T_cam_preop_nominal, seed, full=full)
     res = reg.full or reg.contact
     out = {"time": twin.time, "tumour": target, "method": "all terms" if reg.full else
-           "base + contact" if reg.contact else "base",
+           "base + contact" if reg.contact else "base", "probe_pose": reg.pose_source,
            "seconds": round(reg.base.seconds + (res.seconds if res else 0.0), 1),
            "base_tre_mm": true_tre_mm(reg.model.tumour(reg.base.pose), case.gt_tumour_vertices),
            "faces": case.tumour_faces}
@@ -293,10 +293,10 @@ def _registration_line(r: dict | None) -> str:
         return head + f"; the refinement did not run ({r['reason']})."
     flags = f", flags: {', '.join(r['flags'])}" if r["flags"] else ""
     return (head + f"; after the refinement {r['tre_mm']['centroid_mm']:.2f} mm and "
-            f"{r['tre_mm']['surface_mm']:.2f} mm{flags}; probe self-rotation theta "
-            f"{r['theta_err_deg']:.1f} deg off, ultrasound extrinsic e = {r['e_mm']:.2f} mm "
-            f"({r['e_err_mm']:.2f} mm off). The registered tumour is drawn in "
-            f"{'green' if r['show_ar'] else 'red (AR should not be shown)'} from then on.")
+            f"{r['tre_mm']['surface_mm']:.2f} mm{flags}; probe pose from {r['probe_pose']}, "
+            f"self-rotation theta {r['theta_err_deg']:.1f} deg off, ultrasound extrinsic "
+            f"e = {r['e_mm']:.2f} mm ({r['e_err_mm']:.2f} mm off). The registered tumour is "
+            f"drawn in {'green' if r['show_ar'] else 'red (AR should not be shown)'} from then on.")
 
 
 def _report(s: dict, quick: bool) -> str:

@@ -86,10 +86,11 @@ class RefineOptions:
         theta_bound: half-width about the current theta, rad. e_bounds: (lo, hi) m, narrowed
             to the shifts that keep the image's aperture on the head (`e_range`).
         mismatch_mm: C7 above it after refinement flags the tumour profile as unmatched.
-        mismatch_size, mismatch_min_depth: so does a depth extent of the US profile that
+        mismatch_size, mismatch_min_extent: so does a depth extent of the US profile that
             differs from the registered section's by more than this factor (0.2: +-20 %,
             the size change thesis 5.4.3 (iv) calls significant), tested when the profile
-            spans at least mismatch_min_depth (m) in depth. C7 is centred and compares only
+            spans at least mismatch_min_extent (m) in depth and in width (a sliver of a
+            tumour the lateral border cuts is not sized). C7 is centred and compares only
             what the image shows, so a grown tumour cut by the image border passes C7.
         mismatch_volume: so does a registered tumour whose volume differs from the preop
             model's by more than this fraction: to fit the profile (C9) the deformation had
@@ -150,7 +151,7 @@ class RefineOptions:
     max_c3_px: float = 2.0
     indent_tol: float = 0.005
     mismatch_size: float = 0.2
-    mismatch_min_depth: float = 0.005
+    mismatch_min_extent: float = 0.005
     mismatch_volume: float = 0.05
     converge_c8_mm: float | None = 1.0
     max_penetration: float = 0.010
@@ -179,7 +180,7 @@ class RefineResult:
         base_pose: D after line 1. init_xi: xi after line 2. seconds: wall time.
         depth_ratio: depth extent of the US profile over that of the registered tumour's
             section (both within the field of view) after refinement; None when not
-            measured (no tumour, or a profile under `RefineOptions.mismatch_min_depth`).
+            measured (no tumour, or a profile under `RefineOptions.mismatch_min_extent`).
         volume_ratio: the registered tumour's volume over the preop model's.
     """
 
@@ -248,7 +249,10 @@ class _Problem:
         T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
         sl = terms.slice_tumour(tumour, self.tfaces, T, fov=self.fov)
         dp = float(np.ptp(self.profile[:, 1]))
-        if len(sl.points) < 2 or dp < self.o.mismatch_min_depth:
+        # A profile the image shows only a sliver of (under the extent in depth or width:
+        # a grazing plane, or a tumour the lateral border cuts) is not sized.
+        small = min(dp, float(np.ptp(self.profile[:, 0]))) < self.o.mismatch_min_extent
+        if len(sl.points) < 2 or small:
             return None
         ds = float(np.ptp(sl.points[:, 1]))
         return dp / ds if ds > 0 else None

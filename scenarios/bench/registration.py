@@ -12,17 +12,11 @@ import time
 
 import numpy as np
 
-from algorithms.lup import estimate_pose
 from algorithms.registration.base import ImageAnnotations, reg_prp_to_lap
 from algorithms.registration.metrics import true_tre_mm
 from algorithms.registration.model import DeformableModel, PreopModel
-from algorithms.registration.refine import (
-    ProbeModel,
-    RefineOptions,
-    register,
-    xi_from_lup,
-)
-from scenarios.studies.registration import CASES, make_case, us_observation
+from algorithms.registration.refine import ProbeModel, RefineOptions, register
+from scenarios.studies.registration import CASES, make_case, probe_start, us_observation
 
 
 def bench_registration(quick: bool = False) -> dict:
@@ -44,7 +38,7 @@ def bench_registration(quick: bool = False) -> dict:
     us = us_observation(case)
     probe = ProbeModel(case.probe_radius, case.head_length, case.transducer_length,
                        case.us_start)
-    lup = estimate_pose(case.mask_head, case.K, case.dist, radius=case.probe_radius)
+    lup, xi0, theta0, _ = probe_start(case)
     keep = np.isin(lup.labels, ["line+", "line-", "cap"])
     t_base, t_full, c_base, c_full, base, full = [], [], [], [], None, None
     for _ in range(reps):
@@ -54,7 +48,7 @@ def bench_registration(quick: bool = False) -> dict:
         c_base.append(time.process_time() - c)
         t, c = time.perf_counter(), time.process_time()
         full = register(model, ann, case.K, case.T_cam_preop_nominal, lup.contour[keep],
-                        xi_from_lup(lup.tip, lup.axis), us, probe, RefineOptions())
+                        xi0, us, probe, RefineOptions(), theta0=theta0)
         t_full.append(time.perf_counter() - t)
         c_full.append(time.process_time() - c)
     return {

@@ -35,8 +35,10 @@ from algorithms.registration.refine import (
     xi_from_lup,
 )
 from algorithms.registration.terms import T_cam_us, us_points_cam
+from algorithms.spherocylinder import project_points
 from algorithms.tracking.larlus import LarlusOptions, SixDofEstimate, larlus_pose
 from algorithms.tracking.shaft import fit_shaft_lines
+from algorithms.tracking.tracker import mask_centroid
 from scenarios.policies import ContactSweep
 from twin.annotations import AnnotationNoise, RegistrationCase, registration_case
 from twin.config import DeformationPreset, SceneConfig
@@ -77,6 +79,11 @@ CASES = (
     CaseSpec("p0_far_off", init_error_mm=8.0, init_error_deg=6.0, us_e_mm=3.0),
     CaseSpec("p1_pneumo", patient_seed=1, strength=1.5, us_e_mm=1.5),
     CaseSpec("p0_evolution", tumour_scale=1.4, us_e_mm=2.5),
+    CaseSpec("p2_pneumo", patient_seed=2, us_e_mm=-0.5),
+    CaseSpec("p6_pneumo", patient_seed=6, strength=1.2, us_e_mm=2.5),
+    CaseSpec("p11_pneumo", patient_seed=11, us_e_mm=1.0),
+    CaseSpec("p12_far_off", patient_seed=12, init_error_mm=8.0, init_error_deg=6.0,
+             us_e_mm=2.0),
 )
 # The study's ultrasound image: 24 mm of the 28 mm transducer at the default pixel pitch,
 # so that the aperture can shift by e in [-1, +5] mm and stay on the 30 mm head
@@ -181,11 +188,41 @@ def shaft_pose(case: RegistrationCase, lup: LupResult) -> SixDofEstimate:
     return larlus_pose(lup, shaft, case.K, o)
 
 
+def probe_start(case: RegistrationCase, use_shaft: bool = True
+                ) -> tuple[LupResult, np.ndarray, float | None, SixDofEstimate | None]:
+    """The probe pose Algorithm 5 starts from: (LUP's result, xi0, theta0, LUP*'s estimate).
+
+    LUP runs on the head mask alone. With `use_shaft`, the shaft tells the tip from the back
+    (the head's capsule alone does not): when LUP's tip projects nearer the shaft mask's
+    centroid than its back, LUP runs again with that centroid as the articulation side; and
+    where LUP* gives a pose (`shaft_pose`), xi0 and theta0 are LUP*'s. Else xi0 is LUP's and
+    theta0 None: line 2.5 and C6 give them, as in the thesis."""
+    lup = estimate_pose(case.mask_head, case.K, case.dist, radius=case.probe_radius)
+    xi0 = xi_from_lup(lup.tip, lup.axis) if lup.ok else np.full(5, np.nan)
+    if not use_shaft:
+        return lup, xi0, None, None
+    hint = mask_centroid(case.mask_shaft)
+    if lup.ok and hint is not None:
+        ends = project_points(np.stack([lup.tip, lup.tip - case.head_length * lup.axis]),
+                              case.K, case.dist)
+        if np.linalg.norm(ends[0] - hint) < np.linalg.norm(ends[1] - hint):
+            lup = estimate_pose(case.mask_head, case.K, case.dist, radius=case.probe_radius,
+                                back_hint_px=hint)
+    est = shaft_pose(case, lup)
+    if not est.ok:
+        return probe_start(case, use_shaft=False)[:3] + (est,)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = est.R, est.tip
+    xi, theta = xi_theta_from_pose(T)
+    return lup, xi, theta, est
+
+
 @dataclass
 class Registration:
     """The registrations of one case: Algorithm 5 line 1 (base), lines 1-4 (contact), all
-    of it (full), and all of it with the probe's 6-DoF pose from LUP* instead of LUP + C6
-    (shaft; None when not asked for or when LUP* gives no pose, see `sixdof`)."""
+    of it (full), each from the probe pose of `probe_start` (LUP* where the shaft gives
+    it, see `sixdof`), and all of it from the thesis' probe pose, LUP + line 2.5 + C6's
+    theta (thesis; None when not asked for or when `full` already started from it)."""
 
     model: DeformableModel
     ann: ImageAnnotations
@@ -195,22 +232,27 @@ class Registration:
     contact: RefineResult | None = None
     full: RefineResult | None = None
     sixdof: SixDofEstimate | None = None
-    shaft: RefineResult | None = None
+    thesis: RefineResult | None = None
 
     @property
     def reason(self) -> str:
         """Why only the base method ran ('' when the refinement ran)."""
         return "" if self.contact is not None else (self.lup.reason or self.base.reason)
 
+    @property
+    def pose_source(self) -> str:
+        """Where the probe pose of `contact` and `full` came from: 'LUP*' or 'LUP + C6'."""
+        return "LUP*" if self.sixdof is not None and self.sixdof.ok else "LUP + C6"
+
 
 def register_case(case: RegistrationCase, T0: np.ndarray, seed: int,
                   full: bool = True, options: RefineOptions | None = None,
-                  shaft: bool = False) -> Registration:
+                  use_shaft: bool = True, thesis: bool = False) -> Registration:
     """Register `case` from the initial placement `T0` (camera <- preop): the base method,
     then (when LUP and the base succeed) lines 1-4, then, if `full`, Algorithm 5
     (`options`: its settings, default `RefineOptions(seed=seed)`; lines 1-4 use the same
-    with max_rounds = 0), and, if `shaft` too, Algorithm 5 from the LUP* pose (`shaft_pose`:
-    xi and theta from the head and the shaft, line 2.5 and C6's theta not used)."""
+    with max_rounds = 0), from the probe pose of `probe_start(use_shaft)`; and, if
+    `thesis` too, Algorithm 5 from the thesis' probe pose (LUP + line 2.5 + C6)."""
     pre = PreopModel(case.liver_vertices, case.liver_faces, case.tet_nodes, case.tets,
                      case.tumour_vertices, case.tumour_faces, case.landmarks)
     model = DeformableModel(pre)
@@ -218,40 +260,38 @@ def register_case(case: RegistrationCase, T0: np.ndarray, seed: int,
     us = us_observation(case)
     probe = ProbeModel(case.probe_radius, case.head_length, case.transducer_length,
                        case.us_start)
-    lup = estimate_pose(case.mask_head, case.K, case.dist, radius=case.probe_radius)
+    lup, xi0, theta0, sixdof = probe_start(case, use_shaft)
     o = options or RefineOptions(seed=seed)
-    reg = Registration(model, ann, us, lup, reg_prp_to_lap(model, ann, case.K, T0, o.base))
+    reg = Registration(model, ann, us, lup, reg_prp_to_lap(model, ann, case.K, T0, o.base),
+                       sixdof=sixdof)
     if not lup.ok or not reg.base.ok:
         return reg
-    keep = np.isin(lup.labels, ["line+", "line-", "cap"])
-    args = (model, ann, case.K, T0, lup.contour[keep], xi_from_lup(lup.tip, lup.axis), us,
-            probe)
-    reg.contact = register(*args, options=replace(o, max_rounds=0), base=reg.base)
+
+    def run(lup: LupResult, xi: np.ndarray, theta: float | None, rounds: int | None = None
+            ) -> RefineResult:
+        keep = np.isin(lup.labels, ["line+", "line-", "cap"])
+        oo = o if rounds is None else replace(o, max_rounds=rounds)
+        return register(model, ann, case.K, T0, lup.contour[keep], xi, us, probe, oo,
+                        reg.base, theta0=theta)
+
+    reg.contact = run(lup, xi0, theta0, rounds=0)
     if full:
-        reg.full = register(*args, options=o, base=reg.base)
-    if full and shaft:
-        reg.sixdof = shaft_pose(case, lup)
-        if reg.sixdof.ok:
-            T = np.eye(4)
-            T[:3, :3], T[:3, 3] = reg.sixdof.R, reg.sixdof.tip
-            xi, theta = xi_theta_from_pose(T)
-            reg.shaft = register(*args[:5], xi, *args[6:], options=o, base=reg.base,
-                                 theta0=theta)
-        else:
-            reg.shaft = reg.full
+        reg.full = run(lup, xi0, theta0)
+        if thesis and theta0 is not None:
+            reg.thesis = run(*probe_start(case, use_shaft=False)[:3])
     return reg
 
 
 def run_case(spec: CaseSpec, seed: int, out: Path) -> dict:
-    """Make one case, register it four ways (`register_case` with shaft), score, write its
-    AR image."""
+    """Make one case, register it (`register_case`, with the thesis' probe pose as well),
+    score, write its AR image."""
     t0 = time.perf_counter()
     case, rgb = make_case(spec, seed)
     t_case = time.perf_counter() - t0
     T0 = _perturbed(case.T_cam_preop_nominal, spec,
                     np.random.default_rng(np.random.SeedSequence([seed, 7, len(spec.name)])))
     t1 = time.perf_counter()
-    reg = register_case(case, T0, seed, shaft=True)
+    reg = register_case(case, T0, seed, thesis=True)
     model, ann, us, base = reg.model, reg.ann, reg.us, reg.base
     row: dict = {"case": spec.name, "evolution": spec.evolution, "lup_ok": reg.lup.ok,
                  "us_tumour": bool(len(case.us_profile_px)), "case_seconds": t_case,
@@ -265,9 +305,12 @@ def run_case(spec: CaseSpec, seed: int, out: Path) -> dict:
     row["contact"] = _scores(case, model, reg.contact, reg.contact.pose, ann, us)
     row["all"] = {**_scores(case, model, full, full.pose, ann, us),
                   "rounds": full.rounds, "show_ar": full.show_ar}
-    row["shaft"] = {**_scores(case, model, reg.shaft, reg.shaft.pose, ann, us),
-                    "show_ar": reg.shaft.show_ar, "seconds": reg.shaft.seconds,
-                    "lup_star": reg.sixdof.reason or "used"}
+    row["pose_source"] = reg.pose_source
+    if reg.sixdof is not None and not reg.sixdof.ok:
+        row["lup_star_reason"] = reg.sixdof.reason
+    thesis = reg.thesis or full  # the same registration when LUP* gave no pose
+    row["thesis"] = {**_scores(case, model, thesis, thesis.pose, ann, us),
+                     "show_ar": thesis.show_ar, "seconds": thesis.seconds}
     row["seconds"] = time.perf_counter() - t1
     row["all"]["seconds"] = full.seconds
     colour = (60, 220, 60) if full.show_ar else (220, 60, 60)
@@ -313,16 +356,18 @@ def format_table(rows: list[dict]) -> str:
     lines.append("theta (deg)".ljust(12) + th + f"{mean('all', 'theta_err_deg'):10.1f}")
     lines.append("e (mm)".ljust(12) + "".join(f"{r['all']['e_err_mm']:14.2f}" for r in ok)
                  + f"{mean('all', 'e_err_mm'):10.2f}")
-    if ok and all("shaft" in r for r in ok):
-        # Algorithm 5 from LUP*'s 6-DoF pose (head + shaft) instead of LUP + line 2.5 + C6.
-        lines.append("+ All LUP*".ljust(12) + "".join(
-            _pct(r["base"]["centroid_mm"], r["shaft"]["centroid_mm"]).rjust(14) for r in ok)
-            + _pct(mean("base"), mean("shaft")).rjust(10))
-        for label, f, fmt in (("LUP* (mm)", "centroid_mm", ".2f"),
-                              ("theta LUP*", "theta_err_deg", ".1f"),
-                              ("e LUP* (mm)", "e_err_mm", ".2f")):
-            lines.append(label.ljust(12) + "".join(f"{r['shaft'][f]:14{fmt}}" for r in ok)
-                         + f"{mean('shaft', f):10{fmt}}")
+    if ok and all("thesis" in r for r in ok):
+        # Algorithm 5 from the thesis' probe pose (LUP + line 2.5 + C6's theta).
+        lines.append("+ All (C6)".ljust(12) + "".join(
+            _pct(r["base"]["centroid_mm"], r["thesis"]["centroid_mm"]).rjust(14) for r in ok)
+            + _pct(mean("base"), mean("thesis")).rjust(10))
+        for label, f, fmt in (("C6 (mm)", "centroid_mm", ".2f"),
+                              ("theta C6", "theta_err_deg", ".1f"),
+                              ("e C6 (mm)", "e_err_mm", ".2f")):
+            lines.append(label.ljust(12) + "".join(f"{r['thesis'][f]:14{fmt}}" for r in ok)
+                         + f"{mean('thesis', f):10{fmt}}")
+    if ok and all("pose_source" in r for r in ok):
+        lines.append("probe pose".ljust(12) + "".join(r["pose_source"].rjust(14) for r in ok))
     if all("gt_e_mm" in r for r in ok):
         lines.append("true e (mm)".ljust(12) + "".join(f"{r['gt_e_mm']:14.2f}" for r in ok))
     lines.append("flags".ljust(12) + "".join(
@@ -332,7 +377,8 @@ def format_table(rows: list[dict]) -> str:
                  + "".join(f"{r['all'].get('seconds', r['seconds']):14.1f}" for r in ok))
     lines.append("* mean over the cases without tumour evolution and with the tumour in the US "
                  "image; TRE = true centroid distance; time = one full registration (Algorithm 5);"
-                 " LUP*: the probe's pose from head and shaft (else as All)")
+                 " probe pose of All: LUP* (head and shaft) where it gives one, else LUP + C6;"
+                 " (C6): the thesis' LUP + line 2.5 + C6 throughout")
     return "\n".join(lines)
 
 
@@ -340,7 +386,8 @@ def study_registration(out: Path, quick: bool = False, seed: int = 0) -> dict:
     """Run the registration study; write `registration_study.json`, the table and AR images.
 
     Args:
-        out: output folder (created). quick: the two cases of `QUICK` instead of all five.
+        out: output folder (created). quick: the two cases of `QUICK` instead of all of
+            `CASES`.
         seed: textures, speckle, annotation noise, initial-error and DE seeds.
 
     Returns:
@@ -354,7 +401,7 @@ def study_registration(out: Path, quick: bool = False, seed: int = 0) -> dict:
     rows = [run_case(s, seed, out) for s in specs]
     good = [r for r in rows if "all" in r and _in_mean(r)]
     mean = {}
-    for key in ("base", "contact", "all", "shaft"):
+    for key in ("base", "contact", "all", "thesis"):
         for f in ("centroid_mm", "surface_mm", "theta_err_deg", "e_err_mm", "tre_icp_mm"):
             v = [r[key][f] for r in good if key in r and f in r[key]]
             if v:
@@ -363,7 +410,7 @@ def study_registration(out: Path, quick: bool = False, seed: int = 0) -> dict:
         mean["seconds"] = float(np.mean([r["seconds"] for r in good]))
         mean["nominal_e_err_mm"] = float(np.mean([abs(r["gt_e_mm"]) for r in good]))
         # theta and e of the cases whose probe pose was used (not flagged probe_unreliable)
-        for key in ("all", "shaft"):
+        for key in ("all", "thesis"):
             used = [r for r in good if key in r
                     and "probe_unreliable" not in r[key].get("flags", [])]
             for f in ("theta_err_deg", "e_err_mm"):

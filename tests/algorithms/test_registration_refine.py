@@ -223,6 +223,12 @@ def test_a_grown_tumour_is_flagged_by_its_depth_extent(setup) -> None:
         # the size test alone (C7 below its threshold, as for a tumour the border cuts)
         assert bool(tumour_mismatch(0.0, ratio, o)) == flagged
     assert not tumour_mismatch(0.5, None, o) and tumour_mismatch(2.0, None, o)
+    # A 3 mm wide strip of the profile (a tumour the lateral border cuts) spans its whole
+    # depth but is too narrow to be sized.
+    u = prob.profile[:, 0]
+    prob.profile = prob.profile[np.abs(u - np.median(u)) < 0.0015]
+    assert np.ptp(prob.profile[:, 1]) > o.mismatch_min_extent
+    assert prob.depth_ratio(prob.model.tumour(pose), xi, 0.0, 0.0) is None
 
 
 def test_without_the_refinement_loop_no_tumour_mismatch_is_claimed(setup) -> None:

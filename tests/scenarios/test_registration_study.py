@@ -24,11 +24,11 @@ def test_table_gives_changes_from_the_base_and_excludes_evolution_from_the_mean(
     assert lines[1].split()[-1] == "15.00"  # the mean base TRE of a and b only
     assert lines[2].split()[2:] == ["-20%", "+0%", "+200%", "-7%"]  # "+ Contact" is 2 words
     assert lines[3].split()[2:] == ["-50%", "-50%", "+200%", "-50%"]
-    assert not any("LUP*" in line for line in lines[:-1])
-    for r, full in zip(rows[:3], (4.0, 16.0, 10.0)):
-        r["shaft"] = {"centroid_mm": full, "theta_err_deg": 1.0, "e_err_mm": 0.5}
+    assert not any(line.startswith("+ All (C6)") for line in lines)
+    for r, full in zip(rows[:3], (4.0, 16.0, 10.0), strict=True):
+        r["thesis"] = {"centroid_mm": full, "theta_err_deg": 1.0, "e_err_mm": 0.5}
     lines = format_table(rows).splitlines()
-    row = next(line for line in lines if line.startswith("+ All LUP*"))
+    row = next(line for line in lines if line.startswith("+ All (C6)"))
     assert row.split()[3:] == ["-60%", "-20%", "+0%", "-33%"]
 
 
@@ -82,3 +82,28 @@ def test_cases_have_a_true_extrinsic_the_nominal_does_not_meet() -> None:
         g = us_geometry(1e-3 * c.us_e_mm)
         g.check_probe(ProbeGeometry())  # the shifted aperture stays on the head
         assert g.extrinsic_e == pytest.approx(1e-3 * c.us_e_mm)
+
+
+def test_probe_start_takes_lup_stars_pose_and_falls_back_to_lups() -> None:
+    from types import SimpleNamespace
+
+    from algorithms.registration.refine import theta_of, xi_from_lup
+    from algorithms.tracking.synthetic import look_at_head, probe_masks
+    from scenarios.studies.registration import probe_start
+
+    K = np.array([[617.5, 0.0, 480.0], [0.0, 617.5, 270.0], [0.0, 0.0, 1.0]])
+    h = np.array([0.8, 0.3, 0.5])
+    T = look_at_head(np.array([0.005, 0.0, 0.11]), h / np.linalg.norm(h), np.array([0, 1.0, 0]))
+    head, shaft = probe_masks(T, -0.5, K, None, (960, 540))  # the twin's convex bend
+    case = SimpleNamespace(mask_head=head, mask_shaft=shaft, K=K, dist=np.zeros(5),
+                           probe_radius=0.005, head_length=0.030)
+    lup, xi, theta, est = probe_start(case)
+    assert est.ok and theta is not None
+    assert abs(np.degrees(np.angle(np.exp(1j * (theta - theta_of(T, xi)))))) < 3.0
+    assert np.linalg.norm(xi[2:] - T[:3, 3]) < 0.002
+    # Without the shaft: LUP's 5 DoF, theta left to C6.
+    assert np.linalg.norm(lup.tip - T[:3, 3]) < 0.002  # the shaft told the tip from the back
+    lup, xi, theta, est = probe_start(SimpleNamespace(**{**vars(case), "mask_shaft": None}))
+    np.testing.assert_array_equal(xi, xi_from_lup(lup.tip, lup.axis))
+    assert theta is None and est.reason == "shaft: no_shaft_mask"
+    assert probe_start(case, use_shaft=False)[3] is None
