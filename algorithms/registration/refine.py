@@ -381,19 +381,24 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
     pose = base.pose
     fn2, _ = c2_blocks(model, ann, K, o.lambda2, o.base.px_scale)
     w1 = o.base.c1_weight
+
+    def sixth_dof(pose: Pose, xi: FloatArray) -> float:
+        """theta: the given theta0, else argmin C6 on the model at `pose`."""
+        return _best_theta(prob, pose, xi) if theta0 is None else float(theta0)
+
     with single_threaded_blas():
         # Line 2.5 (not in the thesis): C3 pins xi only up to LUP's two-fold ambiguity (a tilt
         # of the head about m = tip x h with a depth change images the same contour); the
         # pose where the probe touches the liver model (at the contact margin) is kept.
         if not prob.c3_mean_px(xi) <= o.max_c3_px:
-            theta = _best_theta(prob, pose, xi) if theta0 is None else float(theta0)
+            theta = sixth_dof(pose, xi)
             return RefineResult(True, "", [*flags, "probe_unreliable"], pose, xi, theta, 0.0,
                                 model.tumour(pose), [prob.costs(pose, xi, theta, 0.0)],
                                 base.pose, np.asarray(xi0, dtype=np.float64).copy(),
                                 time.perf_counter() - t0, hist)
         if o.lup_tilts_deg > 0 and theta0 is None:
             xi = _lup_branch(prob, pose, xi, o)
-        theta = _best_theta(prob, pose, xi) if theta0 is None else float(theta0)
+        theta = sixth_dof(pose, xi)
         if not -_contact_mm(prob, pose, xi, theta) <= 1e3 * o.max_penetration:
             # The probe lies deeper in the base model than any indentation: the probe pose
             # (or the base model under it) is wrong, and the contact terms cannot say which.
@@ -406,7 +411,7 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
         pose, hist = levenberg_marquardt(model, pose, fn, w1=w1, free=o.gn_free,
                                          max_iter=o.gn_iterations, history=hist)
         # Line 4: theta from the transducer-liver orientation C6 (or the shaft's), e = 0.
-        theta, e = _best_theta(prob, pose, xi) if theta0 is None else float(theta0), 0.0
+        theta, e = sixth_dof(pose, xi), 0.0
         rounds = [prob.costs(pose, xi, theta, e)]
         converged = False
         for k in range(o.max_rounds):
