@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 
 __all__ = [
     "SilhouetteContour",
+    "capsule_hits",
     "pixel_rays",
     "project_points",
     "silhouette_contour",
@@ -134,30 +135,41 @@ def silhouette_mask(
     u = u / np.linalg.norm(u)
     w, h = int(size_wh[0]), int(size_wh[1])
     rays = pixel_rays(K, dist, (w, h))
-    A = tip - float(length) * u
-    e = tip - A
+    hit = capsule_hits(rays, (tip - float(length) * u)[None], (float(length) * u)[None], radius)
+    return hit[0].reshape(h, w)
+
+
+def capsule_hits(rays: FloatArray, A: FloatArray, e: FloatArray, radius: float
+                 ) -> NDArray[np.bool_]:
+    """Which viewing rays meet which capsules: the segments A + s e (s in [0, 1]) of radius
+    `radius`.
+
+    Args:
+        rays: (N, 3) unit viewing rays (t >= 0), cam frame. A: (C, 3) back ends, m.
+        e: (C, 3) segment vectors (back to front), m. radius: m.
+
+    Returns:
+        (C, N) bool: ray n passes within `radius` of segment c.
+    """
+    A = np.asarray(A, dtype=np.float64).reshape(-1, 3)
+    e = np.asarray(e, dtype=np.float64).reshape(-1, 3)
     # Closest points of the ray t*d (t >= 0) and the segment A + s*e (s in [0, 1]), Ericson's
     # clamped solve: exact because the squared distance is convex in (t, s).
-    b = rays @ e
-    p = rays @ A
-    c = float(e @ e)
-    q = float(e @ A)
+    b = e @ rays.T
+    p = A @ rays.T
+    c = np.einsum("ij,ij->i", e, e)[:, None]
+    q = np.einsum("ij,ij->i", e, A)[:, None]
     den = c - b * b
-    if c > 0.0:
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = np.where(den > 1e-15 * max(c, 1e-30), (b * p - q) / den, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(den > 1e-15 * np.maximum(c, 1e-30), (b * p - q) / den, 0.0)
         s = np.clip(s, 0.0, 1.0)
         t = b * s + p
-        neg = t < 0.0
-        s = np.where(neg, np.clip(-q / c, 0.0, 1.0), s)
-        t = np.maximum(t, 0.0)
-    else:
-        s = np.zeros_like(b)
-        t = np.maximum(p, 0.0)
+        s = np.where(t < 0.0, np.where(c > 0.0, np.clip(-q / c, 0.0, 1.0), 0.0), s)
+    t = np.maximum(np.where(c > 0.0, t, p), 0.0)
     # |t d - A - s e|^2 expanded, with |d| = 1.
-    aa = float(A @ A)
+    aa = np.einsum("ij,ij->i", A, A)[:, None]
     d2 = t * t + aa + c * s * s - 2.0 * t * p - 2.0 * t * s * b + 2.0 * s * q
-    return (d2 <= float(radius) ** 2).reshape(h, w)
+    return d2 <= float(radius) ** 2
 
 
 def tangent_plane_normals(

@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 
 from algorithms.lup.result import LupResult
 from algorithms.metrics import rotation_vector
+from algorithms.spherocylinder import capsule_hits, pixel_rays, project_points
 from algorithms.tracking.frames import (
     axis_frame,
     cross3,
@@ -24,8 +25,8 @@ from algorithms.tracking.frames import (
 )
 from algorithms.tracking.shaft import ShaftLines
 
-__all__ = ["LarlusOptions", "SixDofEstimate", "TransducerSide", "larlus_pose",
-           "plane_normal_from_shaft"]
+__all__ = ["LarlusOptions", "SixDofEstimate", "TransducerSide", "head_on_shaft", "larlus_pose",
+           "plane_normal_from_shaft", "pose_on_shaft"]
 
 FloatArray = NDArray[np.float64]
 
@@ -306,3 +307,132 @@ def larlus_pose(lup: LupResult, shaft: ShaftLines, K: FloatArray,
     gvar = float(Jg[2:] @ shaft.line_params_cov @ Jg[2:])
     return SixDofEstimate(True, "", R=R, tip=tip.copy(), cov=cov, aux_axis=s,
                           aux_plane_normal=n_s, aux_tilt_var=gvar, bend=bend)
+
+
+def head_on_shaft(mask_head: NDArray, shaft: ShaftLines, K: FloatArray,
+                  dist: FloatArray | None, radius: float, head_length: float,
+                  bend_deg: tuple[float, float] = (5.0, 63.0), margin_px: int = 30
+                  ) -> tuple[FloatArray, FloatArray, float] | None:
+    """The head pose on the shaft, for when LUP's pose does not fit the shaft (a bend the lever
+    cannot make, e.g. LUP misled by a partly occluded head).
+
+    The shaft's two tangent planes and its radius give its axis line in 3D (n+- . A = -r);
+    the articulation A lies on it and the head axis h makes a bend within `bend_deg` with
+    it. Of these poses, the one whose capsule's image best matches the head mask (IoU over
+    the mask's bounding box grown by `margin_px`) is kept: a grid over the position of A
+    along the axis (2 mm), both directions of the shaft, the bend (5 deg) and the azimuth
+    about the shaft (12 deg) on every 4th pixel, then Nelder-Mead from the five best cells on
+    every pixel. Three unknowns instead of LUP's five, and the head's silhouette lines are
+    not used, so an occluded underside does not tilt the axis.
+
+    Args:
+        mask_head: (H, W) head mask of the distorted image. shaft: ok ShaftLines.
+        K: (3, 3). dist: OpenCV coefficients or None. radius, head_length: m.
+        bend_deg: (min, max) head-shaft bend of the lever, deg.
+
+    Returns:
+        (tip (3,), h (3,) unit, IoU) in the cam frame, or None without head pixels, shaft
+        or an admissible pose in front of the camera.
+    """
+    from scipy.optimize import minimize
+
+    m = np.asarray(mask_head) != 0
+    if not shaft.ok or not m.any():
+        return None
+    K = np.asarray(K, np.float64)
+    H, W = m.shape
+    N = np.stack([shaft.n_plus, shaft.n_minus])
+    X0 = np.linalg.lstsq(N, np.full(2, -radius), rcond=None)[0]  # the axis point nearest C
+    s = unit(shaft.axis)
+    vs, us = np.nonzero(m)
+    u0, u1 = max(int(us.min()) - margin_px, 0), min(int(us.max()) + margin_px, W - 1)
+    v0, v1 = max(int(vs.min()) - margin_px, 0), min(int(vs.max()) + margin_px, H - 1)
+    rays_all = pixel_rays(K, dist, (W, H))
+
+    def roi(step: int) -> tuple[FloatArray, NDArray[np.bool_]]:
+        vv, uu = np.mgrid[v0:v1 + 1:step, u0:u1 + 1:step]
+        return rays_all[(vv * W + uu).ravel()], m[vv, uu].ravel()
+
+    # Positions of A along the axis whose image falls in the box, every 2 mm.
+    lam = np.arange(-0.3, 0.3, 0.002)
+    P = X0 + lam[:, None] * s
+    front = P[:, 2] > 0.01
+    lam, P = lam[front], P[front]
+    if not len(lam):
+        return None
+    uv = project_points(P, K, dist)
+    lam = lam[(uv[:, 0] >= u0) & (uv[:, 0] <= u1) & (uv[:, 1] >= v0) & (uv[:, 1] <= v1)]
+    if not len(lam):
+        return None
+    lo, hi = np.radians(bend_deg)
+
+    def axis_of(sd: FloatArray, beta: FloatArray, phi: FloatArray) -> FloatArray:
+        a = unit(cross3(sd, np.array([1.0, 0, 0]) if abs(sd[0]) < 0.9 else np.array([0, 1.0, 0])))
+        b = cross3(sd, a)
+        return (np.cos(beta)[..., None] * sd + np.sin(beta)[..., None]
+                * (np.cos(phi)[..., None] * a + np.sin(phi)[..., None] * b))
+
+    def iou(rays: FloatArray, obs: NDArray[np.bool_], A: FloatArray, h: FloatArray) -> FloatArray:
+        hit = capsule_hits(rays, A, head_length * h, radius)
+        return (hit & obs).sum(1) / np.maximum((hit | obs).sum(1), 1)
+
+    rays4, obs4 = roi(4)
+    beta, phi = np.meshgrid(np.arange(lo, hi + 1e-9, np.radians(5.0)),
+                            np.radians(np.arange(0.0, 360.0, 12.0)))
+    beta, phi = beta.ravel(), phi.ravel()
+    cells = []
+    for sign in (1.0, -1.0):
+        h = axis_of(sign * s, beta, phi)
+        for lm in lam:
+            A = X0 + lm * s
+            score = iou(rays4, obs4, np.broadcast_to(A, h.shape), h)
+            k = int(np.argmax(score))
+            cells.append((float(score[k]), float(lm), sign, float(beta[k]), float(phi[k])))
+    cells.sort(key=lambda c: -c[0])
+    rays1, obs1 = roi(1)
+    best = (-1.0, X0, s)
+    for _, lm, sign, b0, p0 in cells[:5]:
+        def cost(x: FloatArray, sign: float = sign) -> float:
+            if not lo <= x[1] <= hi:
+                return 1.0
+            h = axis_of(sign * s, np.array([x[1]]), np.array([x[2]]))
+            return -float(iou(rays1, obs1, (X0 + x[0] * s)[None], h)[0])
+
+        r = minimize(cost, np.array([lm, b0, p0]), method="Nelder-Mead",
+                     options={"initial_simplex": np.array([lm, b0, p0]) + np.array(
+                         [[0, 0, 0], [1e-3, 0, 0], [0, np.radians(2.0), 0],
+                          [0, 0, np.radians(4.0)]]), "xatol": 1e-4, "fatol": 1e-4,
+                              "maxiter": 200})
+        if -r.fun > best[0]:
+            h = axis_of(sign * s, np.array([r.x[1]]), np.array([r.x[2]]))[0]
+            best = (-float(r.fun), X0 + r.x[0] * s, h)
+    score, A, h = best
+    if score <= 0.0:
+        return None
+    return A + head_length * h, h, score
+
+
+def pose_on_shaft(mask_head: NDArray, shaft: ShaftLines, K: FloatArray,
+                  dist: FloatArray | None, options: LarlusOptions | None = None
+                  ) -> SixDofEstimate:
+    """The 6-DoF pose of `head_on_shaft` (bend within the options' [min_bend_deg,
+    max_bend_deg]) with its sixth DoF from the shaft, as `larlus_pose` gives it. There is no
+    covariance (NaN): the pose is for a single-frame use such as the registration's start,
+    not for the tracker's filters.
+
+    Returns:
+        SixDofEstimate; ok=False with 'shaft: <reason>' or 'no_pose_on_shaft'.
+    """
+    o = options or LarlusOptions()
+    if not shaft.ok:
+        return SixDofEstimate(False, f"shaft: {shaft.reason}")
+    max_bend = min(o.max_bend_deg, 89.0)
+    found = head_on_shaft(mask_head, shaft, K, dist, o.radius, o.head_length,
+                          (o.min_bend_deg, max_bend))
+    if found is None:
+        return SixDofEstimate(False, "no_pose_on_shaft")
+    tip, h, _ = found
+    s = shaft.axis if float(shaft.axis @ h) >= 0 else -shaft.axis
+    n, bend = plane_normal_from_shaft(h, s, o.side)
+    return SixDofEstimate(True, "", R=rotation_from_axis_normal(h, n), tip=tip, aux_axis=s,
+                          bend=bend)

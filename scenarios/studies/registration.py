@@ -36,7 +36,12 @@ from algorithms.registration.refine import (
 )
 from algorithms.registration.terms import T_cam_us, us_points_cam
 from algorithms.spherocylinder import project_points
-from algorithms.tracking.larlus import LarlusOptions, SixDofEstimate, larlus_pose
+from algorithms.tracking.larlus import (
+    LarlusOptions,
+    SixDofEstimate,
+    larlus_pose,
+    pose_on_shaft,
+)
 from algorithms.tracking.shaft import fit_shaft_lines
 from algorithms.tracking.tracker import mask_centroid
 from scenarios.policies import ContactSweep
@@ -179,13 +184,18 @@ def _scores(case: RegistrationCase, model: DeformableModel, res: RefineResult | 
 def shaft_pose(case: RegistrationCase, lup: LupResult) -> SixDofEstimate:
     """LUP* (thesis 4.3.1) on the case's probe image: LUP's head pose refined so that the
     articulation lies on the shaft's axis, and the sixth DoF from the plane of head and shaft
-    (lever l2 at rest). A head-shaft bend beyond the twin's lever l1 range is refused."""
+    (lever l2 at rest). When LUP's head makes a bend with the shaft that the lever cannot
+    (beyond the twin's l1 range), the head pose is searched on the shaft instead
+    (`pose_on_shaft`: LUP misled by a partly occluded head, p0_strong)."""
     if case.mask_shaft is None:
         return SixDofEstimate(False, "shaft: no_shaft_mask")
     shaft = fit_shaft_lines(case.mask_shaft, case.K, case.dist, occluder=case.mask_head)
     o = LarlusOptions(radius=case.probe_radius, head_length=case.head_length,
                       max_bend_deg=float(np.degrees(PROBE_RANGES["probe_lever_l1"][1])))
-    return larlus_pose(lup, shaft, case.K, o)
+    est = larlus_pose(lup, shaft, case.K, o)
+    if est.reason == "bend_beyond_lever":
+        return pose_on_shaft(case.mask_head, shaft, case.K, case.dist, o)
+    return est
 
 
 def probe_start(case: RegistrationCase, use_shaft: bool = True

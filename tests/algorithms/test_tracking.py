@@ -159,6 +159,47 @@ def test_a_bend_beyond_the_lever_is_refused() -> None:
         LarlusOptions(min_bend_deg=10.0, max_bend_deg=10.0)
 
 
+@pytest.mark.parametrize("seed", [3, 5])
+def test_the_head_is_found_on_the_shaft_when_its_underside_is_hidden(seed: int) -> None:
+    from algorithms.tracking.larlus import head_on_shaft, pose_on_shaft
+    from algorithms.tracking.tracker import mask_centroid
+
+    rng = np.random.default_rng(seed)
+    while True:
+        T = _random_head(rng)
+        head, shaft = probe_masks(T, -0.6, K, None, SIZE)
+        if head.sum() > 1500 and shaft.sum() > 3000:
+            break
+    # Hide a 6 px band along one silhouette line over the back 60 % of the head (the liver
+    # covering a pressed head's underside, as on the study's p0_strong): that line's back
+    # part is then an occlusion edge inside the true outline.
+    import cv2
+
+    ends = K @ np.stack([T[:3, 3], T[:3, 3] - 0.03 * T[:3, 2]]).T
+    (u0, u1), (v0, v1) = ends[0] / ends[2], ends[1] / ends[2]
+    vv, uu = np.mgrid[0:SIZE[1], 0:SIZE[0]]
+    side = (uu - u0) * (v1 - v0) - (vv - v0) * (u1 - u0) > 0
+    along = ((uu - u0) * (u1 - u0) + (vv - v0) * (v1 - v0)) / ((u1 - u0) ** 2 + (v1 - v0) ** 2)
+    band = head & ~cv2.erode(head.astype(np.uint8), np.ones((13, 13), np.uint8)).astype(bool)
+    hidden = band & side & (along > 0.4)
+    sh = fit_shaft_lines(shaft, K, occluder=head)
+    for mask, deg, mm in ((head, 1.0, 0.3), (head & ~hidden, 4.0, 1.5)):
+        tip, h, iou = head_on_shaft(mask, sh, K, None, 0.005, 0.030, (5.0, 63.0))
+        assert math.degrees(math.acos(min(1.0, h @ T[:3, 2]))) < deg
+        assert np.linalg.norm(tip - T[:3, 3]) < 1e-3 * mm and 0.5 < iou <= 1.0
+    # Its sixth DoF is LARLUS's from the same shaft lines (whose own error it shares).
+    est = pose_on_shaft(head, sh, K, None, LarlusOptions(max_bend_deg=63.0))
+    ref = larlus_pose(estimate_pose(head, K, None, 0.005, back_hint_px=mask_centroid(shaft)),
+                      sh, K, LarlusOptions())
+
+    def self_rot(e: SixDofEstimate) -> float:
+        return _self_rot_deg(np.block([[e.R, e.tip[:, None]], [0, 0, 0, 1]]), T)
+
+    assert est.ok and ref.ok and self_rot(est) < self_rot(ref) + 1.0
+    assert head_on_shaft(np.zeros_like(head), sh, K, None, 0.005, 0.030) is None
+    assert pose_on_shaft(head, fit_shaft_lines(None, K), K, None).reason == "shaft: no_shaft_mask"
+
+
 def _noisy_sequence(rng: np.random.Generator, num: int, sd_depth: float, sd_alpha: float,
                     sd_theta: float) -> tuple[np.ndarray, list[SixDofEstimate], np.ndarray]:
     T, ts = sweep_trajectory(num, rng)
