@@ -12,6 +12,7 @@ from enum import Enum
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.optimize import minimize
 
 from algorithms.lup.result import LupResult
 from algorithms.metrics import rotation_vector
@@ -334,8 +335,6 @@ def head_on_shaft(mask_head: NDArray, shaft: ShaftLines, K: FloatArray,
         (tip (3,), h (3,) unit, IoU) in the cam frame, or None without head pixels, shaft
         or an admissible pose in front of the camera.
     """
-    from scipy.optimize import minimize
-
     m = np.asarray(mask_head) != 0
     if not shaft.ok or not m.any():
         return None
@@ -398,11 +397,10 @@ def head_on_shaft(mask_head: NDArray, shaft: ShaftLines, K: FloatArray,
             h = axis_of(sign * s, np.array([x[1]]), np.array([x[2]]))
             return -float(iou(rays1, obs1, (X0 + x[0] * s)[None], h)[0])
 
-        r = minimize(cost, np.array([lm, b0, p0]), method="Nelder-Mead",
-                     options={"initial_simplex": np.array([lm, b0, p0]) + np.array(
-                         [[0, 0, 0], [1e-3, 0, 0], [0, np.radians(2.0), 0],
-                          [0, 0, np.radians(4.0)]]), "xatol": 1e-4, "fatol": 1e-4,
-                              "maxiter": 200})
+        x0 = np.array([lm, b0, p0])
+        simplex = np.vstack([x0, x0 + np.diag([1e-3, np.radians(2.0), np.radians(4.0)])])
+        r = minimize(cost, x0, method="Nelder-Mead", options={
+            "initial_simplex": simplex, "xatol": 1e-4, "fatol": 1e-4, "maxiter": 200})
         if -r.fun > best[0]:
             h = axis_of(sign * s, np.array([r.x[1]]), np.array([r.x[2]]))[0]
             best = (-float(r.fun), X0 + r.x[0] * s, h)
@@ -426,7 +424,7 @@ def pose_on_shaft(mask_head: NDArray, shaft: ShaftLines, K: FloatArray,
     o = options or LarlusOptions()
     if not shaft.ok:
         return SixDofEstimate(False, f"shaft: {shaft.reason}")
-    max_bend = min(o.max_bend_deg, 89.0)
+    max_bend = min(o.max_bend_deg, 89.0)  # the plane of h and s needs h . s > 0
     found = head_on_shaft(mask_head, shaft, K, dist, o.radius, o.head_length,
                           (o.min_bend_deg, max_bend))
     if found is None:
