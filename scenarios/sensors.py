@@ -116,9 +116,6 @@ def noisy_masks(mask_head: np.ndarray, mask_shaft: np.ndarray | None, T_cam_head
     from algorithms.lup.noise import perturb_plane_normals, tip_pixel_offsets
     from algorithms.spherocylinder import project_points, tangent_plane_normals
 
-    def undistort(px: np.ndarray) -> np.ndarray:
-        return undistort_pixels(px, K, dist)
-
     def lines_only(T: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         planes = tangent_plane_normals(T[:3, 3], T[:3, 2], radius)
         # Oriented so that the axis is on the + side: (-m-, -m+).
@@ -128,7 +125,7 @@ def noisy_masks(mask_head: np.ndarray, mask_shaft: np.ndarray | None, T_cam_head
         def shift(px: np.ndarray) -> np.ndarray:
             if len(m) == 0:
                 return np.zeros(len(px))
-            return _line_shift(undistort(px), m, m_new, K)
+            return _line_shift(undistort_pixels(px, K, dist), m, m_new, K)
         return shift
 
     head_lines = lines_only(T_cam_head)
@@ -139,7 +136,7 @@ def noisy_masks(mask_head: np.ndarray, mask_shaft: np.ndarray | None, T_cam_head
 
     def head_shift(px: np.ndarray) -> np.ndarray:
         d = head_lines(px)
-        cap = (undistort(px) - tip_px) @ axis_px > 0
+        cap = (undistort_pixels(px, K, dist) - tip_px) @ axis_px > 0
         draws = np.sort(tip_pixel_offsets((int(cap.sum()),), noise, rng))
         # The thesis' per-pixel distances, arranged along the cap by the ranks of a smooth
         # field: a mask's edge is the envelope of its pixels' shifts, so independent

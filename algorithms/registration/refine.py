@@ -242,6 +242,11 @@ class _Problem:
         return (1e3 * terms.c7_profile_shape(self.profile, sl),
                 1e3 * terms.c8_profile_position(self.profile, sl))
 
+    def c9_mm(self, tumour: FloatArray, xi: FloatArray, theta: float, e: float) -> float:
+        """C9 in mm for one pose of the US plane."""
+        return 1e3 * terms.c9_profile_surface(self.profile_cam(xi, theta, e), tumour,
+                                              self.tfaces)
+
     def depth_ratio(self, tumour: FloatArray, xi: FloatArray, theta: float, e: float
                     ) -> float | None:
         """Depth extent (along v, which the image's lateral borders do not cut) of the US
@@ -269,12 +274,8 @@ class _Problem:
                "C6": terms.c6_transducer_orientation(xi, theta, self.trans, V, self.faces)}
         if self.has_tumour:
             tum = m.tumour(pose)
-            T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
-            sl = terms.slice_tumour(tum, self.tfaces, T, fov=self.fov)
-            out["C7"] = 1e3 * terms.c7_profile_shape(self.profile, sl)
-            out["C8"] = 1e3 * terms.c8_profile_position(self.profile, sl)
-            out["C9"] = 1e3 * terms.c9_profile_surface(self.profile_cam(xi, theta, e), tum,
-                                                       self.tfaces)
+            out["C7"], out["C8"] = self.c78_mm(tum, xi, theta, e)
+            out["C9"] = self.c9_mm(tum, xi, theta, e)
         return out
 
     # ---- Gauss-Newton blocks (line 3 and line 9)
@@ -569,8 +570,7 @@ def _de_step(prob: _Problem, pose: Pose, xi: FloatArray, theta: float, e: float,
             c7, c8 = prob.c78_mm(tum, x[:5], x[5], x[6])
             cost += o.de_lambda7 * c7 + o.de_lambda8 * c8
         if o.de_lambda9 > 0:
-            cost += o.de_lambda9 * 1e3 * terms.c9_profile_surface(
-                prob.profile_cam(x[:5], x[5], x[6]), tum, prob.tfaces)
+            cost += o.de_lambda9 * prob.c9_mm(tum, x[:5], x[5], x[6])
         return cost
 
     res = differential_evolution(f, list(zip(lo, hi, strict=True)), x0=x0, maxiter=o.de_maxiter,
