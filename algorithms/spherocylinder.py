@@ -24,6 +24,7 @@ __all__ = [
     "capsule_hits",
     "pixel_rays",
     "project_points",
+    "ray_segment_distance",
     "silhouette_contour",
     "silhouette_mask",
     "tangent_plane_normals",
@@ -139,17 +140,17 @@ def silhouette_mask(
     return hit[0].reshape(h, w)
 
 
-def capsule_hits(rays: FloatArray, A: FloatArray, e: FloatArray, radius: float
-                 ) -> NDArray[np.bool_]:
-    """Which viewing rays meet which capsules: the segments A + s e (s in [0, 1]) of radius
-    `radius`.
+def ray_segment_distance(rays: FloatArray, A: FloatArray, e: FloatArray
+                         ) -> tuple[FloatArray, FloatArray]:
+    """Distance of each viewing ray from each segment A + s e (s in [0, 1]), and the ray's
+    parameter (depth along the unit ray) at its closest point.
 
     Args:
         rays: (N, 3) unit viewing rays (t >= 0), cam frame. A: (C, 3) back ends, m.
-        e: (C, 3) segment vectors (back to front), m. radius: m.
+        e: (C, 3) segment vectors (back to front), m.
 
     Returns:
-        (C, N) bool: ray n passes within `radius` of segment c.
+        ((C, N) distances, m; (C, N) t >= 0, m).
     """
     A = np.asarray(A, dtype=np.float64).reshape(-1, 3)
     e = np.asarray(e, dtype=np.float64).reshape(-1, 3)
@@ -169,7 +170,22 @@ def capsule_hits(rays: FloatArray, A: FloatArray, e: FloatArray, radius: float
     # |t d - A - s e|^2 expanded, with |d| = 1.
     aa = np.einsum("ij,ij->i", A, A)[:, None]
     d2 = t * t + aa + c * s * s - 2.0 * t * p - 2.0 * t * s * b + 2.0 * s * q
-    return d2 <= float(radius) ** 2
+    return np.sqrt(np.maximum(d2, 0.0)), t
+
+
+def capsule_hits(rays: FloatArray, A: FloatArray, e: FloatArray, radius: float
+                 ) -> NDArray[np.bool_]:
+    """Which viewing rays meet which capsules: the segments A + s e (s in [0, 1]) of radius
+    `radius`.
+
+    Args:
+        rays: (N, 3) unit viewing rays (t >= 0), cam frame. A: (C, 3) back ends, m.
+        e: (C, 3) segment vectors (back to front), m. radius: m.
+
+    Returns:
+        (C, N) bool: ray n passes within `radius` of segment c.
+    """
+    return ray_segment_distance(rays, A, e)[0] <= float(radius)
 
 
 def tangent_plane_normals(

@@ -12,11 +12,16 @@ from enum import Enum
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import minimize
+from scipy.optimize import least_squares, minimize
 
 from algorithms.lup.result import LupResult
 from algorithms.metrics import rotation_vector
-from algorithms.spherocylinder import capsule_hits, pixel_rays, project_points
+from algorithms.spherocylinder import (
+    capsule_hits,
+    pixel_rays,
+    project_points,
+    ray_segment_distance,
+)
 from algorithms.tracking.frames import (
     axis_frame,
     cross3,
@@ -26,8 +31,8 @@ from algorithms.tracking.frames import (
 )
 from algorithms.tracking.shaft import ShaftLines
 
-__all__ = ["LarlusOptions", "SixDofEstimate", "TransducerSide", "head_on_shaft", "larlus_pose",
-           "plane_normal_from_shaft", "pose_on_shaft"]
+__all__ = ["LarlusOptions", "SixDofEstimate", "TransducerSide", "fit_head_on_contour",
+           "head_on_shaft", "larlus_pose", "plane_normal_from_shaft", "pose_on_shaft"]
 
 FloatArray = NDArray[np.float64]
 
@@ -64,6 +69,13 @@ class LarlusOptions:
             covariance (`refine_pose_with_shaft`).
         radius: shaft radius, m.
         min_sd_plane: floor of the sd of n+- . A, m (model error: mesh, rendering).
+        fit_contour: then fit the head pose to LUP's contour points and the shaft's tangent
+            planes jointly (`fit_head_on_contour`; not in the thesis). LUP's conic fit leaves
+            the depth and the axis' tilt about 1 mm / 1-3 deg off on the study's images;
+            the fit takes them to about 0.3 mm / 0.5 deg (docs/tracking.md). The head pose
+            must already make a bend within the lever's range: a head pose the shaft
+            contradicts (an occluded head) is not fitted.
+        shaft_weight: weight of each shaft-plane residual (px) against one contour point's.
     """
 
     side: TransducerSide = TransducerSide.CONVEX
@@ -74,12 +86,16 @@ class LarlusOptions:
     refine_with_shaft: bool = True
     radius: float = 0.005
     min_sd_plane: float = 1e-4
+    fit_contour: bool = False
+    shaft_weight: float = 5.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.min_bend_deg < 90.0 or not self.head_length > 0:
             raise ValueError("min_bend_deg in [0, 90) and head_length > 0")
         if not self.min_bend_deg < self.max_bend_deg <= 180.0:
             raise ValueError("max_bend_deg in (min_bend_deg, 180]")
+        if not self.shaft_weight >= 0:
+            raise ValueError("shaft_weight must be >= 0")
 
 
 def _nan(*shape: int) -> FloatArray:
@@ -255,6 +271,69 @@ def refine_pose_with_shaft(tip: FloatArray, h: FloatArray, cov5: FloatArray,
     return tip + p[:3], hp, 0.5 * (cov + cov.T)
 
 
+def fit_head_on_contour(tip: FloatArray, h: FloatArray, contour_px: FloatArray,
+                        shaft: ShaftLines | None, K: FloatArray, radius: float,
+                        head_length: float, shaft_weight: float = 5.0,
+                        f_scale_px: float = 0.5) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The head pose fitted to its silhouette points and the shaft's tangent planes.
+
+    Robust least squares (soft L1, scale `f_scale_px`) on p = [d_tip (3), w_m, w_v] (LUP's
+    parameters, from (tip, h)) of two kinds of residual, both in pixels:
+    - per contour point q, the distance of its viewing ray from the head's axis segment
+      (A = tip - L h to tip) minus the radius, times f / depth at the closest point: zero
+      where the ray grazes the capsule, so the lines and the tip's cap count alike;
+    - per shaft tangent plane n+-, (n . A + r) f / A_z times `shaft_weight` (the articulation
+      on the shaft's axis, as `refine_pose_with_shaft`; the lines are fitted to hundreds
+      of pixels).
+    Where LUP's conic fit weighs its line and cap estimates, this weighs every point at its
+    own ray, which pins the depth (the head's width) and the tilt in depth better.
+
+    Args:
+        tip: (3,) m, h: (3,) unit axis, cam frame: the start. contour_px: (N, 2) undistorted
+            silhouette points of the head (LUP's 'line+', 'line-' and 'cap' points).
+        shaft: ShaftLines, or None (or not ok) for the contour alone. K: (3, 3).
+        radius: r, m. head_length: L, m.
+
+    Returns:
+        (tip, h, cov5): cov5 the (5, 5) covariance of p at the fit (residual variance times
+        (J^T J)^-1). The start unchanged, cov5 NaN, with fewer than six contour points.
+    """
+    C = np.asarray(contour_px, np.float64).reshape(-1, 2)
+    tip, h = np.asarray(tip, np.float64), unit(np.asarray(h, np.float64))
+    if len(C) < 6:
+        return tip, h, np.full((5, 5), np.nan)
+    K = np.asarray(K, np.float64)
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    rays = _unit_rows(np.column_stack([C, np.ones(len(C))]) @ np.linalg.inv(K).T)
+    Nrm = (np.stack([shaft.n_plus, shaft.n_minus]) if shaft is not None and shaft.ok
+           else np.zeros((0, 3)))
+    m, v = axis_frame(tip, h)
+    scale = np.array([1e-3, 1e-3, 1e-3, 1.0, 1.0])  # tip in mm for the solver
+
+    def pose(p: FloatArray) -> tuple[FloatArray, FloatArray]:
+        q = p * scale
+        return tip + q[:3], unit(rotate_about(rotate_about(h, m, q[3]), v, q[4]))
+
+    def residuals(p: FloatArray) -> FloatArray:
+        t, hp = pose(p)
+        A = t - head_length * hp
+        d, depth = ray_segment_distance(rays, A, head_length * hp)
+        r_c = f * (d[0] - radius) / np.maximum(depth[0], 1e-6)
+        r_s = shaft_weight * f * (Nrm @ A + radius) / max(float(A[2]), 1e-6)
+        return np.concatenate([r_c, r_s])
+
+    res = least_squares(residuals, np.zeros(5), loss="soft_l1", f_scale=f_scale_px,
+                        x_scale=1.0)
+    t, hp = pose(res.x)
+    J = res.jac / scale  # d residual / d [tip (m), w (rad)]
+    dof = max(len(res.fun) - 5, 1)
+    try:
+        cov = 2.0 * res.cost / dof * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        cov = np.full((5, 5), np.nan)
+    return t, hp, 0.5 * (cov + cov.T)
+
+
 def larlus_pose(lup: LupResult, shaft: ShaftLines, K: FloatArray,
                 options: LarlusOptions | None = None,
                 prev_normal: FloatArray | None = None) -> SixDofEstimate:
@@ -281,12 +360,24 @@ def larlus_pose(lup: LupResult, shaft: ShaftLines, K: FloatArray,
     if o.refine_with_shaft:
         tip, h, cov5 = refine_pose_with_shaft(tip, h, cov5, shaft, K, o.radius, o.head_length,
                                               o.min_sd_plane)
-    s = shaft.axis if float(shaft.axis @ h) >= 0 else -shaft.axis
-    n, bend = plane_normal_from_shaft(h, s, o.side, prev_normal if o.follow_previous else None)
-    if not bend >= math.radians(o.min_bend_deg):
-        return SixDofEstimate(False, "shaft_straight", bend=bend)
-    if bend > math.radians(o.max_bend_deg):
-        return SixDofEstimate(False, "bend_beyond_lever", bend=bend)
+    prev = prev_normal if o.follow_previous else None
+
+    def plane(h: FloatArray) -> tuple[FloatArray, FloatArray, float, str]:
+        s = shaft.axis if float(shaft.axis @ h) >= 0 else -shaft.axis
+        n, bend = plane_normal_from_shaft(h, s, o.side, prev)
+        reason = ("shaft_straight" if not bend >= math.radians(o.min_bend_deg) else
+                  "bend_beyond_lever" if bend > math.radians(o.max_bend_deg) else "")
+        return s, n, bend, reason
+
+    s, n, bend, reason = plane(h)
+    if not reason and o.fit_contour:
+        keep = np.isin(lup.labels, ["line+", "line-", "cap"])
+        tip, h, cov_fit = fit_head_on_contour(tip, h, lup.contour[keep], shaft, K, o.radius,
+                                              o.head_length, o.shaft_weight)
+        cov5 = cov_fit if np.isfinite(cov_fit).all() else cov5
+        s, n, bend, reason = plane(h)
+    if reason:
+        return SixDofEstimate(False, reason, bend=bend)
     R = rotation_from_axis_normal(h, n)
     sign = 1.0 if float(n @ cross3(h, s)) > 0 else -1.0
     m, v = axis_frame(tip, h)
@@ -303,7 +394,7 @@ def larlus_pose(lup: LupResult, shaft: ShaftLines, K: FloatArray,
     cov[3:, 3:] = J @ S @ J.T
     cov[:3, 3:] = cov5[:3, 3:5] @ J[:, :2].T
     cov[3:, :3] = cov[:3, 3:].T
-    # w_m and w_v are LUP's own: keep its values rather than their linearisation.
+    # w_m and w_v are LUP's (or the fit's) own: keep them rather than their linearisation.
     cov[3:5, 3:5] = cov5[3:5, 3:5]
     gvar = float(Jg[2:] @ shaft.line_params_cov @ Jg[2:])
     return SixDofEstimate(True, "", R=R, tip=tip.copy(), cov=cov, aux_axis=s,

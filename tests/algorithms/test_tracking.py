@@ -11,7 +11,12 @@ from hypothesis import strategies as st
 
 from algorithms.lup import estimate_pose
 from algorithms.metrics import pose_errors
-from algorithms.spherocylinder import silhouette_mask, tangent_plane_normals
+from algorithms.spherocylinder import (
+    ray_segment_distance,
+    silhouette_contour,
+    silhouette_mask,
+    tangent_plane_normals,
+)
 from algorithms.tracking import (
     LarlusOptions,
     Method,
@@ -29,7 +34,7 @@ from algorithms.tracking import (
     plane_normal_from_shaft,
 )
 from algorithms.tracking.frames import rotate_about
-from algorithms.tracking.larlus import refine_pose_with_shaft
+from algorithms.tracking.larlus import fit_head_on_contour, refine_pose_with_shaft
 from algorithms.tracking.mspdr import MotionSixthDof
 from algorithms.tracking.shaft import shaft_axis_from_lines
 from algorithms.tracking.synthetic import (
@@ -134,6 +139,74 @@ def test_larlus_from_exact_masks_recovers_the_self_rotation() -> None:
         sds.append(math.degrees(math.sqrt(est.cov[5, 5])))
     assert np.median(np.abs(errs)) < 3.0  # the LARLUS target
     assert np.all(np.isfinite(sds)) and np.all(np.asarray(sds) > 0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_ray_segment_distance_is_the_closest_approach(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    rays = rng.normal(size=(20, 3)) + [0.0, 0.0, 2.0]
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    A = rng.normal(size=(3, 3)) * 0.05 + [0.0, 0.0, 0.1]
+    e = rng.normal(size=(3, 3)) * 0.03
+    d, t = ray_segment_distance(rays, A, e)
+    # Brute force over the segment's points and the ray's (t >= 0) parameter.
+    S = A[:, None, :] + np.linspace(0, 1, 2001)[None, :, None] * e[:, None, :]  # (3, 2001, 3)
+    proj = np.maximum(np.einsum("csk,nk->cns", S, rays), 0.0)  # (3, 20, 2001)
+    gap = np.linalg.norm(S[:, None, :, :] - proj[..., None] * rays[None, :, None, :], axis=-1)
+    k = gap.argmin(axis=2)
+    np.testing.assert_allclose(d, gap.min(axis=2), atol=2e-5)
+    np.testing.assert_allclose(t, np.take_along_axis(proj, k[..., None], 2)[..., 0], atol=1e-3)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_the_contour_fit_recovers_the_head_from_its_exact_outline(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    T = _random_head(rng)
+    tip, h = T[:3, 3], T[:3, 2]
+    try:
+        sil = silhouette_contour(tip, h, 0.005, 0.030, K, None, n_line=40, n_cap=20)
+    except ValueError:
+        assume(False)
+    pts = np.vstack([sil.line_plus, sil.cap, sil.line_minus])
+    # A start off in LUP's weak directions: 1.5 mm in depth, the axis tilted 2 deg.
+    m = np.cross(tip, h) / np.linalg.norm(np.cross(tip, h))
+    tip0 = tip + 1.5e-3 * tip / np.linalg.norm(tip)
+    h0 = rotate_about(h, m, math.radians(2.0))
+    tip_f, h_f, cov = fit_head_on_contour(tip0, h0, pts, None, K, 0.005, 0.030)
+    assert np.linalg.norm(tip_f - tip) < 1e-5
+    assert math.degrees(math.acos(min(1.0, h_f @ h))) < 0.01
+    assert np.all(np.linalg.eigvalsh(cov) >= 0)
+    # Too few points: the start back, without a covariance.
+    tip_n, h_n, cov_n = fit_head_on_contour(tip0, h0, pts[:5], None, K, 0.005, 0.030)
+    np.testing.assert_array_equal(tip_n, tip0)
+    assert np.isnan(cov_n).all()
+
+
+def test_the_contour_fit_keeps_larlus_exact_on_exact_masks() -> None:
+    # LUP is already exact on these masks (the study's rendered images are where the fit
+    # gains: docs/tracking.md); the fit must keep it so, covariance included.
+    rng = np.random.default_rng(11)
+    before, after = [], []
+    while len(after) < 8:
+        T = _random_head(rng)
+        head, shaft = probe_masks(T, -rng.uniform(0.35, 0.9), K, None, SIZE)
+        if head.sum() < 500 or shaft.sum() < 3000:
+            continue
+        ys, xs = np.nonzero(shaft)
+        lup = estimate_pose(head, K, None, 0.005, back_hint_px=(xs.mean(), ys.mean()))
+        sh = fit_shaft_lines(shaft, K, occluder=head)
+        ests = [larlus_pose(lup, sh, K, LarlusOptions(fit_contour=f)) for f in (False, True)]
+        if not all(e.ok for e in ests):
+            continue
+        for est, out in zip(ests, (before, after), strict=True):
+            out.append((1e3 * np.linalg.norm(est.tip - T[:3, 3]),
+                        abs(_self_rot_deg(np.block([[est.R, est.tip[:, None]], [0, 0, 0, 1]]), T))))
+        assert np.all(np.isfinite(ests[1].cov)) and np.all(np.linalg.eigvalsh(ests[1].cov) > 0)
+    b, a = np.median(before, axis=0), np.median(after, axis=0)
+    assert a[0] < 0.1 and b[0] < 0.1  # tip, mm
+    assert a[1] < b[1] + 0.3  # self-rotation, deg
 
 
 def test_shaft_failures_are_named() -> None:
