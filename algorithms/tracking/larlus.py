@@ -70,9 +70,9 @@ class LarlusOptions:
         radius: shaft radius, m.
         min_sd_plane: floor of the sd of n+- . A, m (model error: mesh, rendering).
         fit_contour: then fit the head pose to LUP's contour points and the shaft's tangent
-            planes jointly (`fit_head_on_contour`; not in the thesis). LUP's conic fit leaves
-            the depth and the axis' tilt about 1 mm / 1-3 deg off on the study's images;
-            the fit takes them to about 0.3 mm / 0.5 deg (docs/tracking.md). The head pose
+            planes jointly (`fit_head_on_contour`; not in the thesis). On the registration
+            study's images it takes LUP*'s mean tip / axis error from 1.1 mm / 1.0 deg to
+            0.7 mm / 0.55 deg (docs/tracking.md); off by default. The head pose
             must already make a bend within the lever's range: a head pose the shaft
             contradicts (an occluded head) is not fitted.
         shaft_weight: weight of each shaft-plane residual (px) against one contour point's.
@@ -322,8 +322,7 @@ def fit_head_on_contour(tip: FloatArray, h: FloatArray, contour_px: FloatArray,
         r_s = shaft_weight * f * (Nrm @ A + radius) / max(float(A[2]), 1e-6)
         return np.concatenate([r_c, r_s])
 
-    res = least_squares(residuals, np.zeros(5), loss="soft_l1", f_scale=f_scale_px,
-                        x_scale=1.0)
+    res = least_squares(residuals, np.zeros(5), loss="soft_l1", f_scale=f_scale_px)
     t, hp = pose(res.x)
     J = res.jac / scale  # d residual / d [tip (m), w (rad)]
     dof = max(len(res.fun) - 5, 1)
