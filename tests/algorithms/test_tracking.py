@@ -125,9 +125,12 @@ def test_shaft_refinement_corrects_lups_depth_and_tilt(seed: int) -> None:
     np.testing.assert_allclose(tip_f, tip, atol=1e-9)
     np.testing.assert_allclose(h_f, h, atol=1e-9)
 
-def test_larlus_from_exact_masks_recovers_the_self_rotation() -> None:
+@pytest.mark.parametrize("fit_contour", [False, True])
+def test_larlus_from_exact_masks_recovers_the_self_rotation(fit_contour: bool) -> None:
+    # With the contour fit too: LUP is already exact on these masks (the study's rendered
+    # images are where the fit gains: docs/tracking.md), and the fit must keep it so.
     rng = np.random.default_rng(7)
-    errs, sds = [], []
+    errs, sds, tips = [], [], []
     while len(errs) < 8:
         T = _random_head(rng)
         head, shaft = probe_masks(T, -rng.uniform(0.35, 0.9), K, None, SIZE)
@@ -136,13 +139,15 @@ def test_larlus_from_exact_masks_recovers_the_self_rotation() -> None:
         ys, xs = np.nonzero(shaft)
         lup = estimate_pose(head, K, None, 0.005, back_hint_px=(xs.mean(), ys.mean()))
         sh = fit_shaft_lines(shaft, K, occluder=head)
-        est = larlus_pose(lup, sh, K, LarlusOptions())
+        est = larlus_pose(lup, sh, K, LarlusOptions(fit_contour=fit_contour))
         if not est.ok:
             continue
         np.testing.assert_allclose(est.R.T @ est.R, np.eye(3), atol=1e-12)
+        tips.append(np.linalg.norm(est.tip - T[:3, 3]))
         errs.append(_self_rot_deg(np.block([[est.R, est.tip[:, None]], [0, 0, 0, 1]]), T))
         sds.append(math.degrees(math.sqrt(est.cov[5, 5])))
     assert np.median(np.abs(errs)) < 3.0  # the LARLUS target
+    assert np.median(tips) < 1e-4
     assert np.all(np.isfinite(sds)) and np.all(np.asarray(sds) > 0)
 
 
@@ -187,31 +192,6 @@ def test_the_contour_fit_recovers_the_head_from_its_exact_outline(seed: int) -> 
     tip_n, h_n, cov_n = fit_head_on_contour(tip0, h0, pts[:5], None, K, 0.005, 0.030)
     np.testing.assert_array_equal(tip_n, tip0)
     assert np.isnan(cov_n).all()
-
-
-def test_the_contour_fit_keeps_larlus_exact_on_exact_masks() -> None:
-    # LUP is already exact on these masks (the study's rendered images are where the fit
-    # gains: docs/tracking.md); the fit must keep it so, covariance included.
-    rng = np.random.default_rng(11)
-    before, after = [], []
-    while len(after) < 8:
-        T = _random_head(rng)
-        head, shaft = probe_masks(T, -rng.uniform(0.35, 0.9), K, None, SIZE)
-        if head.sum() < 500 or shaft.sum() < 3000:
-            continue
-        ys, xs = np.nonzero(shaft)
-        lup = estimate_pose(head, K, None, 0.005, back_hint_px=(xs.mean(), ys.mean()))
-        sh = fit_shaft_lines(shaft, K, occluder=head)
-        ests = [larlus_pose(lup, sh, K, LarlusOptions(fit_contour=f)) for f in (False, True)]
-        if not all(e.ok for e in ests):
-            continue
-        for est, out in zip(ests, (before, after), strict=True):
-            out.append((1e3 * np.linalg.norm(est.tip - T[:3, 3]),
-                        abs(_self_rot_deg(np.block([[est.R, est.tip[:, None]], [0, 0, 0, 1]]), T))))
-        assert np.all(np.isfinite(ests[1].cov)) and np.all(np.linalg.eigvalsh(ests[1].cov) > 0)
-    b, a = np.median(before, axis=0), np.median(after, axis=0)
-    assert a[0] < 0.1 and b[0] < 0.1  # tip, mm
-    assert a[1] < b[1] + 0.3  # self-rotation, deg
 
 
 def test_shaft_failures_are_named() -> None:
