@@ -285,8 +285,14 @@ def fit_head_on_contour(tip: FloatArray, h: FloatArray, contour_px: FloatArray,
     - per shaft tangent plane n+-, (n . A + r) f / A_z times `shaft_weight` (the articulation
       on the shaft's axis, as `refine_pose_with_shaft`; the lines are fitted to hundreds
       of pixels).
-    Where LUP's conic fit weighs its line and cap estimates, this weighs every point at its
-    own ray, which pins the depth (the head's width) and the tilt in depth better.
+    LUP's own final refinement (`lup.refine.refine_pose`) fits the same points alone, each by
+    its label (an infinite tangent plane for a line point, the cap's sphere for a cap
+    point). This residual needs no label: a point labelled 'line' that lies on the cap, or
+    beyond the articulation, is measured against the capsule it does lie on. Measured on
+    the study's six images: with LUP's residuals in place of these (and the shaft planes),
+    the mean tip / axis / theta errors are 0.84 mm / 0.72 deg / 1.03 deg, against 0.71 mm /
+    0.55 deg / 0.80 deg with these; without the shaft planes the fit wanders (p6_pneumo's
+    axis 4.7 deg off), so the joint fit is what pins the depth and the tilt in depth.
 
     Args:
         tip: (3,) m, h: (3,) unit axis, cam frame: the start. contour_px: (N, 2) undistorted
