@@ -16,15 +16,17 @@ not cut out of it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
+from twin.anatomy.surface import SurfaceMesh
 from twin.render import LaparoscopeFrame
 from twin.sim import Twin
 from twin.transforms import apply_T, inv_T
 from twin.ultrasound.geometry import UltrasoundGeometry
+from twin.ultrasound.labels import Label
 from twin.ultrasound.probe import UltrasoundFrame
 
 
@@ -183,6 +185,10 @@ class RegistrationCase:
         mask_shaft: (H, W) bool probe-shaft mask of the same image (its sixth DoF, LUP*).
         us_profile_px: (P, 2) tumour contour of the US tumour mask, (u, v) px; empty when the
             US image shows no tumour. us_scale: (2,) m/px.
+        us_vessel_walls_px: (vessel index, its wall (K, 2) (u, v) px) of each vessel section
+            in the US image (`vessel_walls`); () when it shows none.
+        vessel_vertices, vessel_faces, vessel_of_face: the preop vessels' tube surfaces as
+            one mesh, and the index of the vessel (in `Patient.vessels`) of each face.
         T_head_us0: (4, 4) nominal us -> head with e = 0.
         probe_radius, head_length, transducer_length, us_start: probe geometry, m
             (us_start: distance behind the tip centre of US column 0 at e = 0).
@@ -224,6 +230,10 @@ class RegistrationCase:
     gt_landmarks: dict[str, np.ndarray]
     us_image_size: tuple[int, int] = (256, 384)
     mask_shaft: np.ndarray | None = None
+    us_vessel_walls_px: tuple[tuple[int, np.ndarray], ...] = ()
+    vessel_vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    vessel_faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+    vessel_of_face: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 def tumour_profile(mask: np.ndarray) -> np.ndarray:
@@ -234,6 +244,31 @@ def tumour_profile(mask: np.ndarray) -> np.ndarray:
         return np.zeros((0, 2))
     c = max(contours, key=cv2.contourArea)
     return c[:, 0, :].astype(np.float64)
+
+
+def vessel_walls(labels: np.ndarray, min_area_px: float = 20.0
+                 ) -> tuple[tuple[int, np.ndarray], ...]:
+    """The walls of the vessel sections of a US label image: per connected section of
+    vessel i (label `Label.VESSEL` + i) of at least `min_area_px`, (i, its outline pixels
+    (K, 2) (u, v) in order whose neighbours outside the section are all parenchyma). Where
+    a section meets the liver's boundary (a vessel that leaves the liver), a tumour or
+    another vessel, its outline is theirs, not the vessel's wall, and is left out."""
+    lab = np.asarray(labels)
+    out = []
+    for value in np.unique(lab[lab >= Label.VESSEL]):
+        m = (lab == value).astype(np.uint8)
+        contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        # Pixels next to anything but parenchyma or this vessel (3 x 3), or on the border.
+        foreign = ((lab != Label.PARENCHYMA) & (m == 0)).astype(np.uint8)
+        near = cv2.dilate(foreign, np.ones((3, 3), np.uint8)).astype(bool)
+        near[[0, -1], :] = True
+        near[:, [0, -1]] = True
+        for c in contours:
+            p = c[:, 0, :]
+            if cv2.contourArea(c) >= min_area_px and (~near[p[:, 1], p[:, 0]]).any():
+                out.append((int(value) - Label.VESSEL,
+                            p[~near[p[:, 1], p[:, 0]]].astype(np.float64)))
+    return tuple(out)
 
 
 def _surface_vertex_of(points: np.ndarray, preop_surface: np.ndarray) -> np.ndarray:
@@ -275,6 +310,7 @@ def registration_case(twin: Twin, frame: LaparoscopeFrame, us: UltrasoundFrame, 
              if k in marks_cam}
     probe = cfg.probe
     g0 = UltrasoundGeometry(g.width, g.depth, g.n_u, g.n_v, g.tip_offset, 0.0)
+    vessels = stacked_meshes([v.mesh for v in pat.vessels])
     return RegistrationCase(
         liver_vertices=pat.liver.vertices.copy(), liver_faces=faces.copy(),
         tet_nodes=vol.nodes.copy(), tets=vol.tets.copy(),
@@ -296,4 +332,16 @@ def registration_case(twin: Twin, frame: LaparoscopeFrame, us: UltrasoundFrame, 
         gt_T_cam_head=twin.T_cam_head(), gt_e=float(g.extrinsic_e),
         gt_landmarks=marks_cam, us_image_size=(g.n_u, g.n_v),
         mask_shaft=frame.mask_shaft.copy(),
+        us_vessel_walls_px=vessel_walls(us.labels),
+        vessel_vertices=vessels[0], vessel_faces=vessels[1], vessel_of_face=vessels[2],
     )
+
+
+def stacked_meshes(meshes: list[SurfaceMesh]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Meshes as one: the stacked vertices (V, 3), the faces reindexed (F, 3), and the index
+    of the mesh of each face (F,)."""
+    offsets = np.cumsum([0] + [len(m.vertices) for m in meshes])
+    return (np.vstack([np.zeros((0, 3))] + [m.vertices for m in meshes]),
+            np.vstack([np.zeros((0, 3), np.int64)]
+                      + [m.faces + o for m, o in zip(meshes, offsets, strict=False)]),
+            np.repeat(np.arange(len(meshes)), [len(m.faces) for m in meshes]))

@@ -129,9 +129,9 @@ def vertex_normals(vertices: FloatArray, faces: IntArray) -> FloatArray:
     """(V, 3) unit area-weighted vertex normals of an outward-oriented surface."""
     tri = vertices[faces]
     fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    vn = np.zeros_like(vertices)
-    for i in range(3):
-        np.add.at(vn, faces[:, i], fn)
+    idx = faces.ravel()
+    w = np.repeat(fn, 3, axis=0)  # each face's normal to its three vertices
+    vn = np.stack([np.bincount(idx, w[:, j], len(vertices)) for j in range(3)], axis=1)
     return vn / np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
 
 
@@ -194,6 +194,41 @@ class SurfaceQuery:
     direction: FloatArray
 
 
+class SurfaceIndex:
+    """A closed surface prepared for repeated closest-point queries (`query_surface`): its
+    triangles, the tree of their centroids and the vertex normals, computed once."""
+
+    def __init__(self, vertices: FloatArray, faces: IntArray) -> None:
+        self.vertices = np.asarray(vertices, dtype=np.float64)
+        self.faces = np.asarray(faces, dtype=np.int64)
+        self.tri = self.vertices[self.faces]
+        self.tree = cKDTree(self.tri.mean(axis=1))
+        self.vn = vertex_normals(self.vertices, self.faces)
+
+    def query(self, points: FloatArray, k: int = 16) -> SurfaceQuery:
+        """As `query_surface(points, vertices, faces, k)`."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        k = min(k, len(self.faces))
+        _, cand = self.tree.query(p, k=k)
+        cand = cand.reshape(len(p), k)
+        t = self.tri[cand]  # (P, k, 3, 3)
+        bary = _closest_on_triangles(p[:, None, :], t[..., 0, :], t[..., 1, :], t[..., 2, :])
+        q = np.einsum("pki,pkij->pkj", bary, t)
+        best = np.argmin(((q - p[:, None, :]) ** 2).sum(axis=2), axis=1)
+        rows = np.arange(len(p))
+        face = cand[rows, best]
+        b = bary[rows, best]
+        qq = q[rows, best]
+        n = np.einsum("pi,pij->pj", b, self.vn[self.faces[face]])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
+        d = np.linalg.norm(p - qq, axis=1)
+        sign = np.where(np.einsum("pi,pi->p", n, p - qq) < 0, -1.0, 1.0)
+        ok = d > 1e-12
+        direction = np.where(ok[:, None], sign[:, None] * (p - qq) / np.where(ok, d, 1.0)[:, None],
+                             n)
+        return SurfaceQuery(face, b, qq, n, sign * d, direction)
+
+
 def query_surface(points: FloatArray, vertices: FloatArray, faces: IntArray, k: int = 16
                   ) -> SurfaceQuery:
     """Closest points, normals and signed distances of `points` (P, 3) to a closed surface.
@@ -201,28 +236,9 @@ def query_surface(points: FloatArray, vertices: FloatArray, faces: IntArray, k: 
     Candidates are the `k` faces with the nearest centroids; on the well-shaped meshes of
     the liver this finds the true closest face. The sign uses the interpolated vertex normal
     at the closest point, which is exact near a smooth surface (the probe is within cm).
+    For many queries of one surface, build its `SurfaceIndex` once.
     """
-    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    tri = vertices[faces]
-    k = min(k, len(faces))
-    _, cand = cKDTree(tri.mean(axis=1)).query(p, k=k)
-    cand = cand.reshape(len(p), k)
-    t = tri[cand]  # (P, k, 3, 3)
-    bary = _closest_on_triangles(p[:, None, :], t[..., 0, :], t[..., 1, :], t[..., 2, :])
-    q = np.einsum("pki,pkij->pkj", bary, t)
-    best = np.argmin(((q - p[:, None, :]) ** 2).sum(axis=2), axis=1)
-    rows = np.arange(len(p))
-    face = cand[rows, best]
-    b = bary[rows, best]
-    qq = q[rows, best]
-    vn = vertex_normals(vertices, faces)
-    n = np.einsum("pi,pij->pj", b, vn[faces[face]])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
-    d = np.linalg.norm(p - qq, axis=1)
-    sign = np.where(np.einsum("pi,pi->p", n, p - qq) < 0, -1.0, 1.0)
-    ok = d > 1e-12
-    direction = np.where(ok[:, None], sign[:, None] * (p - qq) / np.where(ok, d, 1.0)[:, None], n)
-    return SurfaceQuery(face, b, qq, n, sign * d, direction)
+    return SurfaceIndex(vertices, faces).query(points, k)
 
 
 # ------------------------------------------------------------------------- plane sections

@@ -28,6 +28,9 @@ class PreopModel:
         tet_nodes, tets: its tetrahedral volume mesh (for C1).
         tumour_vertices, tumour_faces: the tumour surface.
         landmarks: ordered (L, 3) polylines on the surface: "falciform", "ridge".
+        vessel_vertices, vessel_faces: the vessels' closed tube surfaces, one mesh (empty:
+            none; the ultrasound's vessel sections are then not used). vessel_of_face:
+            (F,) the vessel each face belongs to (the index the ultrasound's walls name).
     """
 
     liver_vertices: FloatArray
@@ -37,18 +40,27 @@ class PreopModel:
     tumour_vertices: FloatArray
     tumour_faces: IntArray
     landmarks: dict[str, FloatArray] = field(default_factory=dict)
+    vessel_vertices: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    vessel_faces: IntArray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+    vessel_of_face: IntArray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def __post_init__(self) -> None:
-        for name in ("liver_vertices", "tet_nodes", "tumour_vertices"):
+        for name in ("liver_vertices", "tet_nodes", "tumour_vertices", "vessel_vertices"):
             a = np.asarray(getattr(self, name), dtype=np.float64)
             if a.ndim != 2 or a.shape[1] != 3:
                 raise ValueError(f"{name} must have shape (N, 3), got {a.shape}")
             object.__setattr__(self, name, a)
-        for name, k in (("liver_faces", 3), ("tets", 4), ("tumour_faces", 3)):
+        for name, k in (("liver_faces", 3), ("tets", 4), ("tumour_faces", 3),
+                        ("vessel_faces", 3)):
             a = np.asarray(getattr(self, name), dtype=np.int64)
             if a.ndim != 2 or a.shape[1] != k:
                 raise ValueError(f"{name} must have shape (N, {k}), got {a.shape}")
             object.__setattr__(self, name, a)
+        owner = np.asarray(self.vessel_of_face, dtype=np.int64).reshape(-1)
+        if len(owner) != len(self.vessel_faces):
+            raise ValueError(f"vessel_of_face must have one entry per vessel face "
+                             f"({len(self.vessel_faces)}), got {len(owner)}")
+        object.__setattr__(self, "vessel_of_face", owner)
 
 
 @dataclass(frozen=True)
@@ -93,8 +105,10 @@ class DeformableModel:
         self.W_surface = red.weights(preop.liver_vertices)
         self.W_tumour = red.weights(preop.tumour_vertices)
         self.W_landmarks = {k: red.weights(v) for k, v in preop.landmarks.items()}
+        self.W_vessels = red.weights(preop.vessel_vertices)
         self.W3_surface = kron_weights(self.W_surface)
         self.W3_tumour = kron_weights(self.W_tumour)
+        self.W3_vessels = kron_weights(self.W_vessels)
         self.W3_landmarks = {k: kron_weights(v) for k, v in self.W_landmarks.items()}
         self.energy_model = NeoHookean(preop.tet_nodes, preop.tets, mu, lam)
         self.volume = float(self.energy_model.volumes.sum())
@@ -126,6 +140,9 @@ class DeformableModel:
 
     def tumour(self, pose: Pose) -> FloatArray:
         return self.points(self.preop.tumour_vertices, self.W_tumour, pose)
+
+    def vessels(self, pose: Pose) -> FloatArray:
+        return self.points(self.preop.vessel_vertices, self.W_vessels, pose)
 
     def landmark(self, name: str, pose: Pose) -> FloatArray:
         return self.points(self.preop.landmarks[name], self.W_landmarks[name], pose)

@@ -23,6 +23,7 @@ from algorithms.registration.base import (
 )
 from algorithms.registration.blas import single_threaded_blas
 from algorithms.registration.geometry import (
+    SurfaceIndex,
     enclosed_volume,
     head_pose,
     probe_samples,
@@ -34,6 +35,7 @@ from algorithms.registration.model import DeformableModel, Pose
 from algorithms.registration.solver import Block, SolveHistory, levenberg_marquardt
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 
 @dataclass(frozen=True)
@@ -49,7 +51,7 @@ class ProbeModel:
 
 @dataclass(frozen=True)
 class UltrasoundObservation:
-    """One US image's tumour annotation.
+    """One US image's tumour annotation (and its vessel sections).
 
     Attributes:
         profile_px: (P, 2) tumour contour (u, v) px; empty when no tumour is seen.
@@ -57,12 +59,18 @@ class UltrasoundObservation:
         image_size: (n_u, n_v) px of the US image, or None (field of view unbounded). With
             it, C7 and C8 compare only the part of the tumour inside the image: the profile
             without its points on the image border, the section clipped to the field of view.
+        vessel_walls_px: the walls of the vessel sections the image shows (not in the
+            thesis; C10): per section, (i, (K, 2) (u, v) px points in order along its
+            outline, without the parts that are not the vessel's wall), i the vessel's index
+            in the model (`PreopModel.vessel_of_face`): a surgeon names the vessels a LUS
+            image shows (the portal branches, the hepatic veins, the vena cava).
     """
 
     profile_px: FloatArray
     scale: FloatArray
     T_head_us0: FloatArray
     image_size: tuple[int, int] | None = None
+    vessel_walls_px: tuple[tuple[int, FloatArray], ...] = ()
 
     @property
     def fov(self) -> FloatArray | None:
@@ -126,6 +134,14 @@ class RefineOptions:
         lambda9: weight of C9 (not in the thesis: the US profile points to the model tumour's
             surface, mean mm^2 over the profile's points) in line 9, as lambda8; 0 leaves it
             out (the thesis' line 9).
+        lambda10, de_lambda10: weights of C10 (not in the thesis: the US vessel walls' points
+            to the surface of the model vessel each belongs to, as C9 for the tumour) in
+            line 9 and in the DE. C10 is used only where the image shows a wall of one of the
+            model's vessels; 0 leaves it out.
+        vessel_gate_mm: a vessel whose wall points lie farther than this (mean, mm) from the
+            model vessel after line 4 is left out of C10 (flag 'vessel_far'): the model has
+            it elsewhere than the image (a vessel the base method misplaced, as the vena cava
+            behind the liver, or a misnamed one), farther than the refinement can bring it.
     """
 
     lambda2: float = 0.1
@@ -161,6 +177,9 @@ class RefineOptions:
     de_lambda8: float = 0.0
     de_lambda9: float = 4.0
     lambda9: float = 3.0
+    lambda10: float = 1.0
+    de_lambda10: float = 1.0
+    vessel_gate_mm: float = 20.0
     base: BaseOptions = field(default_factory=BaseOptions)
 
 
@@ -173,10 +192,11 @@ class RefineResult:
         reason: '' or why not. flags: conditions met, e.g. 'no_us_tumour',
             'tumour_mismatch' (the preop tumour does not match the US profile: thesis 5.4.4,
             AR should not be shown), 'not_converged', 'probe_unreliable' (the probe pose
-            does not fit the probe contour: the base result is returned).
+            does not fit the probe contour: the base result is returned), 'vessel_far' (a
+            vessel the US shows was left out of C10, `RefineOptions.vessel_gate_mm`).
         pose: D. xi: (5,). theta: rad. e: m.
         tumour_cam: (M, 3) the deformed tumour (for full-tumour AR).
-        rounds: per refinement round, the thesis cost of each term (C1-C8).
+        rounds: per refinement round, the cost of each term (C1-C8, and C9, C10).
         base_pose: D after line 1. init_xi: xi after line 2. seconds: wall time.
         depth_ratio: depth extent of the US profile over that of the registered tumour's
             section (both within the field of view) after refinement; None when not
@@ -227,6 +247,35 @@ class _Problem:
         self.has_tumour = len(self.profile) >= 3
         self.faces = model.preop.liver_faces
         self.tfaces = model.preop.tumour_faces
+        # C10's points: each vessel wall every 1 mm, off the image border, grouped by vessel
+        # (the vessel's index, its model faces, the points).
+        pre = model.preop
+        self.walls: list[tuple[int, IntArray, FloatArray]] = []
+        for i in sorted({i for i, _ in us.vessel_walls_px}):
+            faces = pre.vessel_faces[pre.vessel_of_face == i]
+            pts = [terms.profile_in_fov(terms.thin_polyline(terms.profile_metric(w, us.scale),
+                                                            1e-3), self.fov)
+                   for j, w in us.vessel_walls_px if j == i]
+            if len(faces) and sum(map(len, pts)):
+                self.walls.append((i, faces, np.vstack(pts)))
+
+    @property
+    def n_wall(self) -> int:
+        return sum(len(p) for *_, p in self.walls)
+
+    @property
+    def has_vessels(self) -> bool:
+        return self.n_wall >= 3
+
+    def drop_far_vessels(self, pose: Pose, xi: FloatArray, theta: float, e: float,
+                         gate_mm: float) -> list[int]:
+        """Leave out of C10 the vessels whose wall points lie farther than `gate_mm` (mean)
+        from their model vessel at this start; returns their indices."""
+        T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
+        far = [i for (i, _, p), s in zip(self.walls, self.vessel_surfaces(pose), strict=True)
+               if 1e3 * terms.c9_profile_surface(terms.us_points_cam(p, T), s) > gate_mm]
+        self.walls = [w for w in self.walls if w[0] not in far]
+        return far
 
     # ---- thesis values
     def c3_mean_px(self, xi: FloatArray) -> float:
@@ -242,10 +291,22 @@ class _Problem:
         return (1e3 * terms.c7_profile_shape(self.profile, sl),
                 1e3 * terms.c8_profile_position(self.profile, sl))
 
-    def c9_mm(self, tumour: FloatArray, xi: FloatArray, theta: float, e: float) -> float:
-        """C9 in mm for one pose of the US plane."""
-        return 1e3 * terms.c9_profile_surface(self.profile_cam(xi, theta, e), tumour,
-                                              self.tfaces)
+    def c9_mm(self, tumour: SurfaceIndex, xi: FloatArray, theta: float, e: float) -> float:
+        """C9 in mm for one pose of the US plane (`tumour`: the model tumour's surface)."""
+        return 1e3 * terms.c9_profile_surface(self.profile_cam(xi, theta, e), tumour)
+
+    def vessel_surfaces(self, pose: Pose) -> list[SurfaceIndex]:
+        """The surface of each model vessel that C10's walls name, at D."""
+        V = self.model.vessels(pose)
+        return [SurfaceIndex(V, faces) for _, faces, _ in self.walls]
+
+    def c10_mm(self, vessels: list[SurfaceIndex], xi: FloatArray, theta: float, e: float
+               ) -> float:
+        """C10 in mm for one pose of the US plane: C9's distance, of each vessel's wall
+        points to its model vessel (`vessels`: `vessel_surfaces`), over all the points."""
+        T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
+        return 1e3 * sum(len(p) * terms.c9_profile_surface(terms.us_points_cam(p, T), s)
+                         for (*_, p), s in zip(self.walls, vessels, strict=True)) / self.n_wall
 
     def depth_ratio(self, tumour: FloatArray, xi: FloatArray, theta: float, e: float
                     ) -> float | None:
@@ -275,7 +336,9 @@ class _Problem:
         if self.has_tumour:
             tum = m.tumour(pose)
             out["C7"], out["C8"] = self.c78_mm(tum, xi, theta, e)
-            out["C9"] = self.c9_mm(tum, xi, theta, e)
+            out["C9"] = self.c9_mm(SurfaceIndex(tum, self.tfaces), xi, theta, e)
+        if self.has_vessels:
+            out["C10"] = self.c10_mm(self.vessel_surfaces(pose), xi, theta, e)
         return out
 
     # ---- Gauss-Newton blocks (line 3 and line 9)
@@ -332,6 +395,24 @@ class _Problem:
             r, J = terms.c9_residuals(Q, m.tumour(pose), self.tfaces)
             Jp = m.chain(J, m.preop.tumour_vertices, m.W3_tumour, pose) if jac else None
             return [Block("C9", lam * 1e6, r, Jp)]
+
+        return fn
+
+    def c10_blocks(self, xi: FloatArray, theta: float, e: float, lam: float):
+        """Residual function of C10 for this image's vessel walls at (xi, theta, e), mm: one
+        block per vessel, its wall points to its model surface."""
+        m = self.model
+        T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
+        walls = [(faces, terms.us_points_cam(p, T)) for _, faces, p in self.walls]
+
+        def fn(pose: Pose, jac: bool = True) -> list[Block]:
+            V = m.vessels(pose)
+            out = []
+            for faces, Q in walls:
+                r, J = terms.c9_residuals(Q, V, faces)
+                Jp = m.chain(J, m.preop.vessel_vertices, m.W3_vessels, pose) if jac else None
+                out.append(Block("C10", lam * 1e6, r, Jp))
+            return out
 
         return fn
 
@@ -413,17 +494,22 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
                                          max_iter=o.gn_iterations, history=hist)
         # Line 4: theta from the transducer-liver orientation C6 (or the shaft's), e = 0.
         theta, e = sixth_dof(pose, xi), 0.0
+        if prob.has_vessels and prob.drop_far_vessels(pose, xi, theta, e, o.vessel_gate_mm):
+            flags.append("vessel_far")
         rounds = [prob.costs(pose, xi, theta, e)]
         converged = False
         for k in range(o.max_rounds):
             # Line 7: differential evolution on (xi, theta, e) for lambda3 C3 + the US terms.
             if prob.has_tumour:
                 xi, theta, e = _de_step(prob, pose, xi, theta, e, o, seed=o.seed + k)
-            # Lines 8-9: Gauss-Newton on D for C1 + l2 C2 + l4 C4 + l5 C5 + l8 C8 (+ l9 C9).
+            # Lines 8-9: Gauss-Newton on D for C1 + l2 C2 + l4 C4 + l5 C5 + l8 C8 (+ l9 C9,
+            # + l10 C10).
             U_prev = pose.U.copy()
             fns = [fn2, prob.contact_blocks(xi, theta, e, with_tumour=True)]
             if o.lambda9 > 0 and prob.has_tumour:
                 fns.append(prob.c9_blocks(xi, theta, e, o.lambda9 / len(prob.profile)))
+            if o.lambda10 > 0 and prob.has_vessels:
+                fns.append(prob.c10_blocks(xi, theta, e, o.lambda10 / prob.n_wall))
             pose, hist = levenberg_marquardt(model, pose, prob.combined(*fns), w1=w1,
                                              free=o.gn_free, max_iter=o.gn_iterations,
                                              history=hist)
@@ -544,9 +630,11 @@ def _best_theta(prob: _Problem, pose: Pose, xi: FloatArray) -> float:
 def _de_step(prob: _Problem, pose: Pose, xi: FloatArray, theta: float, e: float,
              o: RefineOptions, seed: int) -> tuple[FloatArray, float, float]:
     """Line 7: (xi, theta, e) = argmin de_lambda7 C7 + lambda3 C3 (mean px) + de_lambda8 C8
-    + de_lambda9 C9 (C7-C9 in mm, at the round's D) + the prior about the current pose, by
-    differential evolution (e within `e_range`)."""
+    + de_lambda9 C9 + de_lambda10 C10 (C7-C10 in mm, at the round's D) + the prior about the
+    current pose, by differential evolution (e within `e_range`)."""
     tum = prob.model.tumour(pose)
+    tum_index = SurfaceIndex(tum, prob.tfaces)
+    ves = prob.vessel_surfaces(pose) if prob.has_vessels and o.de_lambda10 > 0 else None
     da, dt = o.xi_bounds
     e_lo, e_hi = e_range(prob.probe, prob.fov, o.e_bounds)
     e_hi = max(e_hi, e_lo + 1e-9)  # the DE needs a box of non-zero width
@@ -570,7 +658,9 @@ def _de_step(prob: _Problem, pose: Pose, xi: FloatArray, theta: float, e: float,
             c7, c8 = prob.c78_mm(tum, x[:5], x[5], x[6])
             cost += o.de_lambda7 * c7 + o.de_lambda8 * c8
         if o.de_lambda9 > 0:
-            cost += o.de_lambda9 * prob.c9_mm(tum, x[:5], x[5], x[6])
+            cost += o.de_lambda9 * prob.c9_mm(tum_index, x[:5], x[5], x[6])
+        if ves is not None:
+            cost += o.de_lambda10 * prob.c10_mm(ves, x[:5], x[5], x[6])
         return cost
 
     res = differential_evolution(f, list(zip(lo, hi, strict=True)), x0=x0, maxiter=o.de_maxiter,

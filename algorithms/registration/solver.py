@@ -47,7 +47,9 @@ class SolveHistory:
 def _evaluate(model: DeformableModel, pose: Pose, fn: ResidualFn, w1: float, jac: bool = True
               ) -> tuple[float, dict[str, float], list[Block]]:
     blocks = fn(pose, jac)
-    costs = {b.name: float(b.lam * (b.r @ b.r)) for b in blocks}
+    costs: dict[str, float] = {}
+    for b in blocks:  # blocks of one name (one per vessel, C10) add up
+        costs[b.name] = costs.get(b.name, 0.0) + float(b.lam * (b.r @ b.r))
     if w1 > 0:
         costs["C1"] = w1 * model.c1(pose)
     total = float(sum(costs.values()))

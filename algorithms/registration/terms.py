@@ -21,6 +21,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from algorithms.registration.geometry import (
+    SurfaceIndex,
     SurfaceQuery,
     head_pose,
     point_polyline_distance,
@@ -305,6 +306,17 @@ def resample_closed(poly: FloatArray, spacing: float) -> FloatArray:
     return resample_segments(ends, spacing)[0]
 
 
+def thin_polyline(points: FloatArray, spacing: float) -> FloatArray:
+    """The points (K, D) of a dense polyline, one per `spacing` of its length (the first of
+    each): a pixel outline with gaps thinned to about `spacing` apart."""
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) == 0:
+        return p
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    _, first = np.unique(np.floor(s / spacing), return_index=True)
+    return p[first]
+
+
 @dataclass(frozen=True)
 class TumourSlice:
     """The deformed tumour cut by the US plane, in US-plane metric coordinates.
@@ -454,11 +466,11 @@ def us_points_cam(profile_m: FloatArray, T_cam_us_: FloatArray) -> FloatArray:
     return p @ T[:3, :2].T + T[:3, 3]
 
 
-def c9_profile_surface(profile_cam: FloatArray, tumour_cam: FloatArray, faces: IntArray
-                       ) -> float:
+def c9_profile_surface(profile_cam: FloatArray, tumour: SurfaceIndex) -> float:
     """C9 (not in the thesis) = 1/P sum_p |d+-(E S p, surf(tumour(D)))|, metres: the mean
     distance of the US tumour profile points, placed in 3D by the probe pose, to the model
-    tumour's surface.
+    tumour's surface (`tumour`: `SurfaceIndex(tumour_cam, faces)`). C10 is the same distance
+    for the vessel sections' walls and the model vessels.
 
     Unlike C7 and C8, which compare the profile with the section inside the plane, C9 also
     sees how far the plane is from the tumour's centre: a model tumour farther from the
@@ -468,7 +480,7 @@ def c9_profile_surface(profile_cam: FloatArray, tumour_cam: FloatArray, faces: I
     """
     if len(profile_cam) == 0:
         return 0.0
-    return float(np.abs(query_surface(profile_cam, tumour_cam, faces).signed).mean())
+    return float(np.abs(tumour.query(profile_cam).signed).mean())
 
 
 def c9_residuals(profile_cam: FloatArray, tumour_cam: FloatArray, faces: IntArray

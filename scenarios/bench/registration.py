@@ -14,9 +14,15 @@ import numpy as np
 
 from algorithms.registration.base import ImageAnnotations, reg_prp_to_lap
 from algorithms.registration.metrics import true_tre_mm
-from algorithms.registration.model import DeformableModel, PreopModel
+from algorithms.registration.model import DeformableModel
 from algorithms.registration.refine import ProbeModel, RefineOptions, register
-from scenarios.studies.registration import CASES, make_case, probe_start, us_observation
+from scenarios.studies.registration import (
+    CASES,
+    make_case,
+    preop_model,
+    probe_start,
+    us_observation,
+)
 
 
 def bench_registration(quick: bool = False) -> dict:
@@ -30,9 +36,7 @@ def bench_registration(quick: bool = False) -> dict:
     reps = 1 if quick else 3
     case, _ = make_case(CASES[0], seed=0)
     t0 = time.perf_counter()
-    pre = PreopModel(case.liver_vertices, case.liver_faces, case.tet_nodes, case.tets,
-                     case.tumour_vertices, case.tumour_faces, case.landmarks)
-    model = DeformableModel(pre)
+    model = DeformableModel(preop_model(case))
     t_model = time.perf_counter() - t0
     ann = ImageAnnotations(case.silhouette, case.falciform, case.ridge)
     us = us_observation(case)

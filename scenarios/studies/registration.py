@@ -141,11 +141,20 @@ def make_case(spec: CaseSpec, seed: int, max_steps: int = 900
     return registration_case(twin, frame, us, target, geometry, noise=NOISE, rng=rng), frame.rgb
 
 
+def preop_model(case: RegistrationCase) -> PreopModel:
+    """The registration's preoperative model of a case: liver, volume, the imaged tumour,
+    landmarks and vessels."""
+    return PreopModel(case.liver_vertices, case.liver_faces, case.tet_nodes, case.tets,
+                      case.tumour_vertices, case.tumour_faces, case.landmarks,
+                      case.vessel_vertices, case.vessel_faces, case.vessel_of_face)
+
+
 def us_observation(case: RegistrationCase) -> UltrasoundObservation:
     """The registration's ultrasound input of a case: its tumour profile, scales, nominal
-    extrinsic and image size (`case.us_image_size`)."""
+    extrinsic, image size (`case.us_image_size`) and vessel sections."""
     return UltrasoundObservation(case.us_profile_px, case.us_scale, case.T_head_us0,
-                                 image_size=case.us_image_size)
+                                 image_size=case.us_image_size,
+                                 vessel_walls_px=case.us_vessel_walls_px)
 
 
 def _perturbed(T: np.ndarray, spec: CaseSpec, rng: np.random.Generator) -> np.ndarray:
@@ -263,9 +272,7 @@ def register_case(case: RegistrationCase, T0: np.ndarray, seed: int,
     (`options`: its settings, default `RefineOptions(seed=seed)`; lines 1-4 use the same
     with max_rounds = 0), from the probe pose of `probe_start(use_shaft)`; and, if
     `thesis` too, Algorithm 5 from the thesis' probe pose (LUP + line 2.5 + C6)."""
-    pre = PreopModel(case.liver_vertices, case.liver_faces, case.tet_nodes, case.tets,
-                     case.tumour_vertices, case.tumour_faces, case.landmarks)
-    model = DeformableModel(pre)
+    model = DeformableModel(preop_model(case))
     ann = ImageAnnotations(case.silhouette, case.falciform, case.ridge)
     us = us_observation(case)
     probe = ProbeModel(case.probe_radius, case.head_length, case.transducer_length,

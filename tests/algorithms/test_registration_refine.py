@@ -23,7 +23,7 @@ from algorithms.registration.refine import (
 )
 from algorithms.spherocylinder import silhouette_contour
 from twin.anatomy import default_patient, tetrahedralize
-from twin.annotations import liver_silhouette, visible_polyline
+from twin.annotations import liver_silhouette, stacked_meshes, visible_polyline
 
 K = np.array([[617.5, 0.0, 479.5], [0.0, 617.5, 269.5], [0.0, 0.0, 1.0]])
 SIZE = (960, 540)
@@ -40,7 +40,8 @@ def setup():
     p = default_patient()
     vol = tetrahedralize(p.liver, target_nodes=1600)
     pre = PreopModel(p.liver.vertices, p.liver.faces, vol.nodes, vol.tets,
-                     p.tumours[0].vertices, p.tumours[0].faces, dict(p.landmarks))
+                     p.tumours[0].vertices, p.tumours[0].faces, dict(p.landmarks),
+                     *stacked_meshes([v.mesh for v in p.vessels]))
     model = DeformableModel(pre, n_controls=200)
     V = p.liver.vertices @ T_NOMINAL[:3, :3].T + T_NOMINAL[:3, 3]
     marks = {k: v @ T_NOMINAL[:3, :3].T + T_NOMINAL[:3, 3] for k, v in p.landmarks.items()}
@@ -347,3 +348,84 @@ def test_a_tumour_the_refinement_had_to_inflate_is_flagged(setup) -> None:
     assert not tumour_mismatch(0.0, None, o, ratios[1.0])
     assert tumour_mismatch(0.0, None, o, ratios[1.4])
     assert tumour_mismatch(0.0, None, o, 1.0 - 2 * o.mismatch_volume)
+
+
+def _cava_walls(setup, e_true: float):
+    """A probe whose US plane (theta = 0) cuts the model's vena cava (vessel 0, a straight
+    tube crossing the plane at right angles), and the section's wall at 0.1 mm per pixel,
+    as the image made with the true extrinsic e_true shows it."""
+    model, ann, _, _ = setup
+    pose = model.rest_pose(T_NOMINAL)
+    pre = model.preop
+    faces = pre.vessel_faces[pre.vessel_of_face == 0]
+    V = model.vessels(pose)
+    xi = _probe_through(V[np.unique(faces)].mean(0))
+    sl = terms.slice_tumour(V, faces, terms.T_cam_us(xi, 0.0, e_true, T_HEAD_US0))
+    us = _observation(sl)
+    return model, ann, pose, xi, UltrasoundObservation(np.zeros((0, 2)), us.scale, T_HEAD_US0,
+                                                        vessel_walls_px=((0, us.profile_px),))
+
+
+def test_c10_is_the_distance_of_the_vessel_walls_to_their_model_vessel(setup) -> None:
+    model, ann, pose, xi, us = _cava_walls(setup, 0.0)
+    contour = silhouette_contour(xi[2:], AXIS_X, 0.005, 0.030, K).outline
+    prob = _Problem(model, ann, K, contour, us, ProbeModel(), RefineOptions())
+    assert prob.has_vessels and not prob.has_tumour
+    assert np.ptp(prob.walls[0][2], axis=0).min() > 0.015  # the cava's ~21 mm section
+    surfaces = prob.vessel_surfaces(pose)
+    assert prob.c10_mm(surfaces, xi, 0.0, 0.0) < 0.1
+    # e shifts the section 2 mm along the head axis, in the plane: the circle's points then
+    # lie (2 / pi) 2 mm from the tube on average.
+    assert prob.c10_mm(surfaces, xi, 0.0, 0.002) == pytest.approx(4.0 / np.pi, abs=0.15)
+    assert prob.costs(pose, xi, 0.0, 0.0)["C10"] < 0.1
+    # Named as another vessel, the wall lies far from it: C10 leaves it out.
+    wrong = UltrasoundObservation(us.profile_px, us.scale, T_HEAD_US0,
+                                  vessel_walls_px=((2, us.vessel_walls_px[0][1]),))
+    prob2 = _Problem(model, ann, K, contour, wrong, ProbeModel(), RefineOptions())
+    assert prob2.drop_far_vessels(pose, xi, 0.0, 0.0, gate_mm=20.0) == [2]
+    assert not prob2.has_vessels and prob.drop_far_vessels(pose, xi, 0.0, 0.0, 20.0) == []
+
+
+def test_c10_brings_back_a_vessel_displaced_in_the_us_plane(setup) -> None:
+    # The model lies 2 mm off the cava's wall, along the image's depth: the LM on C10 (the
+    # Jacobians through the model's deformation) brings the model's cava back onto it.
+    from algorithms.registration.solver import levenberg_marquardt
+
+    model, ann, pose, xi, us = _cava_walls(setup, 0.0)
+    contour = silhouette_contour(xi[2:], AXIS_X, 0.005, 0.030, K).outline
+    prob = _Problem(model, ann, K, contour, us, ProbeModel(), RefineOptions())
+    T_off = T_NOMINAL.copy()
+    T_off[:3, 3] += 0.002 * terms.T_cam_us(xi, 0.0, 0.0, T_HEAD_US0)[:3, 1]
+    start = model.rest_pose(T_off)
+    c10 = prob.c10_blocks(xi, 0.0, 0.0, 1.0 / prob.n_wall)
+    before = prob.c10_mm(prob.vessel_surfaces(start), xi, 0.0, 0.0)
+    after, _ = levenberg_marquardt(model, start, c10, w1=100.0, free="deform", max_iter=8)
+    assert before > 1.0 and prob.c10_mm(prob.vessel_surfaces(after), xi, 0.0, 0.0) < 0.2
+
+
+def test_a_vessel_far_from_its_model_is_left_out_and_flagged(setup) -> None:
+    model, ann, xi, contour = setup
+    circle = 30.0 * np.c_[np.cos(np.arange(0, 6.28, 0.05)), np.sin(np.arange(0, 6.28, 0.05))]
+    us = UltrasoundObservation(np.zeros((0, 2)), np.array([1e-4, 1e-4]), T_HEAD_US0,
+                               vessel_walls_px=((3, circle + [0.0, 100.0]),))
+    res = register(model, ann, K, T_NOMINAL, contour, xi, us, ProbeModel(), FAST)
+    assert res.ok and {"no_us_tumour", "vessel_far"} <= set(res.flags)
+    assert "C10" not in res.rounds[-1]
+
+
+def test_blocks_of_one_name_add_up_in_the_solver_cost(setup) -> None:
+    from algorithms.registration.solver import Block, _evaluate
+
+    model = setup[0]
+    blocks = [Block("C10", 2.0, np.array([1.0, 1.0]), None), Block("C10", 1.0, np.array([3.0]),
+                                                                      None)]
+    total, costs, _ = _evaluate(model, model.rest_pose(T_NOMINAL), lambda p, j: blocks, 0.0)
+    assert costs["C10"] == total == 2.0 * 2 + 9.0
+
+
+def test_the_preop_model_checks_its_vessels(setup) -> None:
+    pre = setup[0].preop
+    with pytest.raises(ValueError, match="vessel_of_face"):
+        PreopModel(pre.liver_vertices, pre.liver_faces, pre.tet_nodes, pre.tets,
+                   pre.tumour_vertices, pre.tumour_faces, pre.landmarks, pre.vessel_vertices,
+                   pre.vessel_faces, pre.vessel_of_face[:-1])

@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from algorithms.registration import terms
 from algorithms.registration.geometry import (
+    SurfaceIndex,
     head_pose,
     probe_samples,
     project,
@@ -301,15 +302,16 @@ def test_c9_is_the_distance_of_the_profile_to_the_tumour_surface() -> None:
     prof = terms.slice_tumour(V, F, T).points
     Q = terms.us_points_cam(prof, T)
     np.testing.assert_allclose((Q - T[:3, 3]) @ T[:3, 2], 0.0, atol=1e-12)  # in the plane
-    assert terms.c9_profile_surface(Q, V, F) == pytest.approx(0.0, abs=2e-4)
+    assert terms.c9_profile_surface(Q, SurfaceIndex(V, F)) == pytest.approx(0.0, abs=2e-4)
     r = np.sqrt(R**2 - d**2)
     for s in (0.002, -0.003):
         moved = V + s * T[:3, 2]
         expected = np.sqrt(r**2 + (d - s) ** 2) - R
-        assert terms.c9_profile_surface(Q, moved, F) == pytest.approx(abs(expected), abs=3e-4)
+        c9 = terms.c9_profile_surface(Q, SurfaceIndex(moved, F))
+        assert c9 == pytest.approx(abs(expected), abs=3e-4)
         r9, _ = terms.c9_residuals(Q, moved, F)
         assert np.median(r9) == pytest.approx(expected, abs=3e-4)  # signed: > 0 outside
-    assert terms.c9_profile_surface(np.zeros((0, 3)), V, F) == 0.0
+    assert terms.c9_profile_surface(np.zeros((0, 3)), SurfaceIndex(V, F)) == 0.0
 
 
 @settings(max_examples=15, deadline=None)
@@ -325,6 +327,24 @@ def test_c9_jacobian_matches_finite_differences(seed: int) -> None:
     rm, _ = terms.c9_residuals(Q, V - d, F)
     # Exact except where the closest feature switches (a measure-zero kink): allow one point.
     assert np.sum(~np.isclose((rp - rm) / 2, J @ d.ravel(), rtol=1e-4, atol=1e-14)) <= 1
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(2e-4, 2e-3))
+def test_thin_polyline_keeps_one_point_per_spacing_of_length(seed: int, spacing: float) -> None:
+    rng = np.random.default_rng(seed)
+    # A dense random walk (0.1 mm steps), with a gap: a pixel outline partly left out.
+    p = np.cumsum(rng.normal(0, 1e-4, (400, 2)), axis=0)
+    p[200:] += rng.normal(0, 3e-3, 2)
+    kept = terms.thin_polyline(p, spacing)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    # The kept points are the first of the polyline's points in each `spacing` of its length
+    # (the gap's length holds none), in order.
+    idx = [int(np.flatnonzero((p == k).all(axis=1))[0]) for k in kept]
+    bins = np.floor(s / spacing)
+    np.testing.assert_array_equal(bins[idx], np.unique(bins))
+    assert all(bins[i - 1] < bins[i] for i in idx if i > 0)
+    assert terms.thin_polyline(np.zeros((0, 2)), spacing).shape == (0, 2)
 
 
 def test_enclosed_volume_of_a_sphere() -> None:

@@ -15,9 +15,11 @@ from twin.annotations import (
     project_pinhole,
     registration_case,
     tumour_profile,
+    vessel_walls,
     visible_polyline,
 )
 from twin.ultrasound.geometry import UltrasoundGeometry
+from twin.ultrasound.labels import Label
 from twin.ultrasound.probe import UltrasoundProbe
 
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
@@ -89,13 +91,48 @@ def test_tumour_profile_of_a_disc() -> None:
     assert tumour_profile(np.zeros((10, 10), bool)).shape == (0, 2)
 
 
+def test_vessel_walls_are_the_outline_parts_that_border_parenchyma() -> None:
+    lab = np.full((120, 160), Label.PARENCHYMA, np.uint8)
+    yy, xx = np.mgrid[:120, :160]
+
+    def disc(u: float, v: float, r: float) -> np.ndarray:
+        return (xx - u) ** 2 + (yy - v) ** 2 <= r**2
+
+    lab[disc(40, 30, 10)] = Label.VESSEL  # vessel 0, all inside the liver
+    lab[disc(60, 75, 10) & (yy < 80)] = Label.VESSEL + 2  # leaves the liver at row 80
+    lab[yy >= 80] = Label.BACKGROUND
+    lab[disc(110, 48, 8)] = Label.VESSEL + 1  # runs into a tumour
+    lab[disc(110, 30, 12)] = Label.TUMOUR
+    lab[disc(150, 10, 2)] = Label.VESSEL  # under min_area_px
+    walls = vessel_walls(lab)
+    assert sorted(i for i, _ in walls) == [0, 1, 2]
+    w = {i: p for i, p in walls}
+    # The whole outline of the section inside the liver, on its circle.
+    np.testing.assert_allclose(np.linalg.norm(w[0] - [40, 30], axis=1), 10, atol=1.0)
+    assert len(w[0]) > 0.9 * len(tumour_profile(disc(40, 30, 10)))
+    # Not the liver's boundary, nor the tumour's, but the rest of the circle.
+    np.testing.assert_allclose(np.linalg.norm(w[2] - [60, 75], axis=1), 10, atol=1.0)
+    assert w[2][:, 1].max() == 78 and w[2][:, 1].min() == 65  # row 79 borders the background
+    assert np.linalg.norm(w[1] - [110, 30], axis=1).min() > 12.5
+    np.testing.assert_allclose(np.linalg.norm(w[1] - [110, 48], axis=1), 8, atol=1.0)
+    assert vessel_walls(np.full((10, 10), Label.PARENCHYMA, np.uint8)) == ()
+
+
 def test_registration_case_from_the_twin(twin, renderer) -> None:
     twin.reset()
     frame = renderer.render()
     us = UltrasoundProbe(twin).frame()
     case = registration_case(twin, frame, us, 0)
-    # The default start: probe in the air, so no tumour in the ultrasound image.
-    assert case.us_profile_px.shape == (0, 2)
+    # The default start: probe in the air, so no tumour (nor vessel) in the ultrasound image.
+    assert case.us_profile_px.shape == (0, 2) and case.us_vessel_walls_px == ()
+    # The preop vessels as one mesh, each face naming its vessel.
+    vessels = twin.patient.vessels
+    assert len(case.vessel_of_face) == len(case.vessel_faces) == sum(
+        len(v.mesh.faces) for v in vessels)
+    for i, v in enumerate(vessels):
+        np.testing.assert_array_equal(
+            case.vessel_vertices[case.vessel_faces[case.vessel_of_face == i]],
+            v.mesh.vertices[v.mesh.faces])
     assert case.mask_head.shape == (case.image_size[1], case.image_size[0])
     assert len(case.silhouette) >= 1
     # Noise-free landmarks lie on the projected GT landmark polylines.
