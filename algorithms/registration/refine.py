@@ -120,7 +120,7 @@ class RefineOptions:
             registration with the base result, flag 'probe_unreliable', m.
         de_prior_sigma: (axis angles rad, tip m, theta rad, e m): the DE adds
             sum((x - x_init) / sigma)^2 to its objective (a Gaussian prior about the pose
-            of lines 2-4; None: no prior).
+            of lines 2-4; None: no prior). On e, the calibration's uncertainty (2 mm).
         de_lambda7, de_lambda8, de_lambda9: weights of C7, C8 and C9 (mm) beside lambda3 C3
             in the DE's objective (line 7). The thesis' is C7 + lambda3 C3 (1, 0, 0). The
             default is C9 alone: C7 and C8 compare the profile with the plane's section of
@@ -172,7 +172,7 @@ class RefineOptions:
     converge_c8_mm: float | None = 1.0
     max_penetration: float = 0.010
     de_prior_sigma: tuple[float, float, float, float] | None = (np.radians(1.0), 0.0005,
-                                                                np.radians(2.5), 0.003)
+                                                                np.radians(2.5), 0.002)
     de_lambda7: float = 0.0
     de_lambda8: float = 0.0
     de_lambda9: float = 4.0

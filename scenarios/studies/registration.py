@@ -311,8 +311,9 @@ def run_case(spec: CaseSpec, seed: int, out: Path) -> dict:
     reg = register_case(case, T0, seed, thesis=True)
     model, ann, us, base = reg.model, reg.ann, reg.us, reg.base
     row: dict = {"case": spec.name, "evolution": spec.evolution, "lup_ok": reg.lup.ok,
-                 "us_tumour": bool(len(case.us_profile_px)), "case_seconds": t_case,
-                 "gt_e_mm": 1e3 * case.gt_e}
+                 "us_tumour": bool(len(case.us_profile_px)),
+                 "us_vessels": sorted({i for i, _ in case.us_vessel_walls_px}),
+                 "case_seconds": t_case, "gt_e_mm": 1e3 * case.gt_e}
     row["base"] = {**_scores(case, model, None, base.pose, ann, us), "ok": base.ok,
                    "seconds": base.seconds}
     if reg.full is None:
