@@ -60,7 +60,8 @@ _REGISTER_MIN_TUMOUR_PX = 300
 def _register(twin: Twin, frame, us: UltrasoundFrame, seed: int, full: bool) -> dict | None:
     """Register the preoperative model to this moment when the coupled ultrasound shows a
     tumour well (else None): the registered tumour in the camera frame and the scores."""
-    ids, counts = np.unique(us.tumour_ids[us.tumour_ids >= 0], return_counts=True)
+    seen = us.seen_tumour_ids
+    ids, counts = np.unique(seen[seen >= 0], return_counts=True)
     if not us.coupled or not len(ids) or counts.max() < _REGISTER_MIN_TUMOUR_PX:
         return None
     target = int(ids[np.argmax(counts)])

@@ -183,10 +183,12 @@ class RegistrationCase:
         silhouette, falciform, ridge: annotated image polylines, lists of (N, 2).
         mask_head: (H, W) bool probe-head mask of the rendered (distorted) image.
         mask_shaft: (H, W) bool probe-shaft mask of the same image (its sixth DoF, LUP*).
-        us_profile_px: (P, 2) tumour contour of the US tumour mask, (u, v) px; empty when the
-            US image shows no tumour. us_scale: (2,) m/px.
+        us_profile_px: (P, 2) tumour contour of the US tumour mask in the coupled columns,
+            (u, v) px; empty when the US image shows no tumour. us_scale: (2,) m/px.
         us_vessel_walls_px: (vessel index, its wall (K, 2) (u, v) px) of each vessel section
             in the US image (`vessel_walls`); () when it shows none.
+        us_coupled_columns: (n_u,) bool the US image's columns whose element is coupled; the
+            others image nothing, so the profile and the walls come from the coupled ones.
         vessel_vertices, vessel_faces, vessel_of_face: the preop vessels' tube surfaces as
             one mesh, and the index of the vessel (in `Patient.vessels`) of each face.
         T_head_us0: (4, 4) nominal us -> head with e = 0.
@@ -231,6 +233,7 @@ class RegistrationCase:
     us_image_size: tuple[int, int] = (256, 384)
     mask_shaft: np.ndarray | None = None
     us_vessel_walls_px: tuple[tuple[int, np.ndarray], ...] = ()
+    us_coupled_columns: np.ndarray | None = None
     vessel_vertices: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     vessel_faces: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
     vessel_of_face: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
@@ -246,14 +249,18 @@ def tumour_profile(mask: np.ndarray) -> np.ndarray:
     return c[:, 0, :].astype(np.float64)
 
 
-def vessel_walls(labels: np.ndarray, min_area_px: float = 20.0
-                 ) -> tuple[tuple[int, np.ndarray], ...]:
+def vessel_walls(labels: np.ndarray, coupled_columns: np.ndarray | None = None,
+                 min_area_px: float = 20.0) -> tuple[tuple[int, np.ndarray], ...]:
     """The walls of the vessel sections of a US label image: per connected section of
     vessel i (label `Label.VESSEL` + i) of at least `min_area_px`, (i, its outline pixels
     (K, 2) (u, v) in order whose neighbours outside the section are all parenchyma). Where
     a section meets the liver's boundary (a vessel that leaves the liver), a tumour or
-    another vessel, its outline is theirs, not the vessel's wall, and is left out."""
+    another vessel, its outline is theirs, not the vessel's wall, and is left out; so is
+    what lies in or next to an uncoupled column (`coupled_columns` (w,) bool: the image
+    shows nothing there)."""
     lab = np.asarray(labels)
+    if coupled_columns is not None:
+        lab = np.where(np.asarray(coupled_columns, bool)[None, :], lab, Label.BACKGROUND)
     out = []
     for value in np.unique(lab[lab >= Label.VESSEL]):
         m = (lab == value).astype(np.uint8)
@@ -311,6 +318,7 @@ def registration_case(twin: Twin, frame: LaparoscopeFrame, us: UltrasoundFrame, 
     probe = cfg.probe
     g0 = UltrasoundGeometry(g.width, g.depth, g.n_u, g.n_v, g.tip_offset, 0.0)
     vessels = stacked_meshes([v.mesh for v in pat.vessels])
+    coupled = np.asarray(us.coupled_elements, bool).copy()  # the columns the image shows
     return RegistrationCase(
         liver_vertices=pat.liver.vertices.copy(), liver_faces=faces.copy(),
         tet_nodes=vol.nodes.copy(), tets=vol.tets.copy(),
@@ -322,7 +330,7 @@ def registration_case(twin: Twin, frame: LaparoscopeFrame, us: UltrasoundFrame, 
         falciform=perturb(lines.get("falciform", []), noise, rng),
         ridge=perturb(lines.get("ridge", []), noise, rng),
         mask_head=frame.mask_head.copy(),
-        us_profile_px=tumour_profile(us.tumour_ids == tumour),
+        us_profile_px=tumour_profile(us.seen_tumour_ids == tumour),
         us_scale=us.scale.copy(), T_head_us0=g0.T_head_us(probe),
         probe_radius=probe.radius, head_length=probe.head_length,
         transducer_length=probe.transducer_length, us_start=g.tip_offset,
@@ -332,7 +340,7 @@ def registration_case(twin: Twin, frame: LaparoscopeFrame, us: UltrasoundFrame, 
         gt_T_cam_head=twin.T_cam_head(), gt_e=float(g.extrinsic_e),
         gt_landmarks=marks_cam, us_image_size=(g.n_u, g.n_v),
         mask_shaft=frame.mask_shaft.copy(),
-        us_vessel_walls_px=vessel_walls(us.labels),
+        us_vessel_walls_px=vessel_walls(us.labels, coupled), us_coupled_columns=coupled,
         vessel_vertices=vessels[0], vessel_faces=vessels[1], vessel_of_face=vessels[2],
     )
 

@@ -64,6 +64,8 @@ class UltrasoundObservation:
             outline, without the parts that are not the vessel's wall), i the vessel's index
             in the model (`PreopModel.vessel_of_face`): a surgeon names the vessels a LUS
             image shows (the portal branches, the hepatic veins, the vena cava).
+        coupled_columns: (n_u,) bool the image columns whose transducer element is coupled
+            (the rest image nothing), or None (all; needs image_size).
     """
 
     profile_px: FloatArray
@@ -71,13 +73,22 @@ class UltrasoundObservation:
     T_head_us0: FloatArray
     image_size: tuple[int, int] | None = None
     vessel_walls_px: tuple[tuple[int, FloatArray], ...] = ()
+    coupled_columns: NDArray[np.bool_] | None = None
+
+    def __post_init__(self) -> None:
+        c = self.coupled_columns
+        if c is not None and (self.image_size is None or np.shape(c) != (self.image_size[0],)):
+            raise ValueError("coupled_columns needs image_size and one entry per image column, "
+                             f"got shape {np.shape(c)}")
 
     @property
-    def fov(self) -> FloatArray | None:
-        """(2,) (width, depth) of the image's field of view, m (pixel centres end to end)."""
+    def fov(self) -> terms.FieldOfView | None:
+        """The image's field of view, m (pixel centres end to end), with its coupled columns."""
         if self.image_size is None:
             return None
-        return (np.asarray(self.image_size, dtype=np.float64) - 1.0) * np.asarray(self.scale)
+        w, d = (np.asarray(self.image_size, dtype=np.float64) - 1.0) * np.asarray(self.scale)
+        cols = None if self.coupled_columns is None else np.asarray(self.coupled_columns, bool)
+        return terms.FieldOfView(float(w), float(d), cols)
 
 
 @dataclass(frozen=True)
@@ -536,16 +547,16 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
                         time.perf_counter() - t0, hist, ratio, vol)
 
 
-def e_range(probe: ProbeModel, fov: FloatArray | None, bounds: tuple[float, float]
-            ) -> tuple[float, float]:
+def e_range(probe: ProbeModel, fov: terms.FieldOfView | FloatArray | None,
+            bounds: tuple[float, float]) -> tuple[float, float]:
     """The extrinsics e (m) in `bounds` for which the image's aperture lies on the head's
-    cylinder: us_start + e >= 0 and us_start + e + width <= head_length (width = fov[0]).
+    cylinder: us_start + e >= 0 and us_start + e + width <= head_length (the fov's width).
     A wider shift would put transducer elements beyond the tip or the articulation."""
     lo, hi = bounds
     if fov is None:
         return lo, hi
     lo = max(lo, -probe.us_start)
-    hi = min(hi, probe.head_length - probe.us_start - float(fov[0]))
+    hi = min(hi, probe.head_length - probe.us_start - terms.as_fov(fov).width)
     return (lo, hi) if lo <= hi else (0.0, 0.0)
 
 

@@ -332,27 +332,64 @@ class TumourSlice:
     miss: float
 
 
-def in_fov(xy: FloatArray, fov: FloatArray | None, margin: float = 0.0) -> np.ndarray:
-    """(N,) bool: US-plane points (N, 2) inside the image field of view [0, w] x [0, d]
-    shrunk by `margin` (all True without a field of view)."""
-    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-    if fov is None:
-        return np.ones(len(xy), dtype=bool)
+@dataclass(frozen=True)
+class FieldOfView:
+    """The part of the US plane an image shows, in US-plane metres: [0, width] x [0, depth]
+    (pixel centres end to end), and of it only the columns whose transducer element is
+    coupled (`columns`, (n_u,) bool; None: all). An uncoupled element images nothing: its
+    column is dark, as the image's border is."""
+
+    width: float
+    depth: float
+    columns: NDArray[np.bool_] | None = None
+
+    def contains(self, xy: FloatArray, margin: float = 0.0) -> np.ndarray:
+        """(N,) bool: points (N, 2) inside, `margin` (m) from the border and from any
+        uncoupled column."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        x, y = xy[:, 0], xy[:, 1]
+        ok = (x >= margin) & (x <= self.width - margin) & (y >= margin) & (y <= self.depth - margin)
+        if self.columns is not None:
+            n = len(self.columns)
+            pitch = self.width / max(n - 1, 1)
+            lo, hi = (np.clip(np.rint((x + dx) / pitch).astype(int), 0, n - 1)
+                      for dx in (-margin, margin))
+            # No uncoupled column from lo to hi: count them with a cumulative sum.
+            off = np.concatenate([[0], np.cumsum(~np.asarray(self.columns, bool))])
+            ok &= off[hi + 1] == off[lo]
+        return ok
+
+
+def as_fov(fov: FieldOfView | FloatArray | None) -> FieldOfView | None:
+    """A `FieldOfView` from one, from its (width, depth), or None."""
+    if fov is None or isinstance(fov, FieldOfView):
+        return fov
     w, d = np.asarray(fov, dtype=np.float64)
-    return ((xy[:, 0] >= margin) & (xy[:, 0] <= w - margin) & (xy[:, 1] >= margin)
-            & (xy[:, 1] <= d - margin))
+    return FieldOfView(float(w), float(d))
 
 
-def profile_in_fov(profile_m: FloatArray, fov: FloatArray | None, margin: float = 3e-4
-                   ) -> FloatArray:
-    """The US profile points (P, 2) off the image border: where the tumour leaves the image
-    its mask outline runs along the border, which is the image's edge, not the tumour's."""
+def in_fov(xy: FloatArray, fov: FieldOfView | FloatArray | None, margin: float = 0.0
+           ) -> np.ndarray:
+    """(N,) bool: US-plane points (N, 2) inside the image's field of view shrunk by `margin`
+    (`FieldOfView.contains`; all True without a field of view)."""
+    f = as_fov(fov)
+    if f is None:
+        return np.ones(len(np.asarray(xy).reshape(-1, 2)), dtype=bool)
+    return f.contains(xy, margin)
+
+
+def profile_in_fov(profile_m: FloatArray, fov: FieldOfView | FloatArray | None,
+                   margin: float = 3e-4) -> FloatArray:
+    """The US profile points (P, 2) off the image border (and off uncoupled columns): where
+    the tumour leaves the image its mask outline runs along the border, which is the
+    image's edge, not the tumour's."""
     p = np.asarray(profile_m, dtype=np.float64).reshape(-1, 2)
     return p[in_fov(p, fov, margin)]
 
 
 def slice_tumour(tumour_cam: FloatArray, faces: IntArray, T_cam_us_: FloatArray,
-                 spacing: float = 1e-3, fov: FloatArray | None = None) -> TumourSlice:
+                 spacing: float = 1e-3, fov: FieldOfView | FloatArray | None = None
+                 ) -> TumourSlice:
     """U(D, xi, theta, e): the tumour section by the US plane (z_us = 0), sampled at 1 mm.
 
     With `fov` = (width, depth) m, only the section segments inside the image's field of
@@ -368,7 +405,8 @@ def slice_tumour(tumour_cam: FloatArray, faces: IntArray, T_cam_us_: FloatArray,
     if fov is not None:
         keep = in_fov(ends[:, 0], fov) & in_fov(ends[:, 1], fov)
         if not keep.any():
-            w, d = np.asarray(fov, dtype=np.float64)
+            f = as_fov(fov)
+            w, d = f.width, f.depth
             q = ends.reshape(-1, 2)
             out = np.hypot(np.maximum(np.maximum(-q[:, 0], q[:, 0] - w), 0.0),
                            np.maximum(np.maximum(-q[:, 1], q[:, 1] - d), 0.0))
@@ -406,7 +444,7 @@ def c8_profile_position(profile_m: FloatArray, sl: TumourSlice, miss_penalty: fl
 
 
 def c8_residuals(profile_m: FloatArray, tumour_cam: FloatArray, faces: IntArray,
-                 T_cam_us_: FloatArray, fov: FloatArray | None = None
+                 T_cam_us_: FloatArray, fov: FieldOfView | FloatArray | None = None
                  ) -> tuple[FloatArray, sp.csr_matrix]:
     """Least-squares C8: r = E (S p_bar) - u_bar (3,), cam frame, with d r / d(tumour vertices).
 

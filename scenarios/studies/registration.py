@@ -127,11 +127,15 @@ def make_case(spec: CaseSpec, seed: int, max_steps: int = 900
         twin.step()
         if i % 5 == 4:
             us = probe.frame()
-            if us.coupled and (us.tumour_ids == target).sum() > 400:
+            # A frame a sonographer keeps: 400 pixels of the target, 90 % of its section under
+            # coupled elements (an uncoupled element images nothing).
+            shown = (us.seen_tumour_ids == target).sum()
+            if us.coupled and shown > 400 and shown >= 0.9 * (us.tumour_ids == target).sum():
                 break
     us = probe.frame()
-    ids, counts = np.unique(us.tumour_ids[us.tumour_ids >= 0], return_counts=True)
-    if (us.tumour_ids == target).sum() <= 400 and len(ids):
+    seen = us.seen_tumour_ids
+    ids, counts = np.unique(seen[seen >= 0], return_counts=True)
+    if (seen == target).sum() <= 400 and len(ids):
         # The sweep did not bring the target into the image (p1: the probe rides onto the
         # other tumour): register the tumour the ultrasound shows most.
         target = int(ids[np.argmax(counts)])
@@ -151,10 +155,11 @@ def preop_model(case: RegistrationCase) -> PreopModel:
 
 def us_observation(case: RegistrationCase) -> UltrasoundObservation:
     """The registration's ultrasound input of a case: its tumour profile, scales, nominal
-    extrinsic, image size (`case.us_image_size`) and vessel sections."""
+    extrinsic, image size (`case.us_image_size`), coupled columns and vessel walls."""
     return UltrasoundObservation(case.us_profile_px, case.us_scale, case.T_head_us0,
                                  image_size=case.us_image_size,
-                                 vessel_walls_px=case.us_vessel_walls_px)
+                                 vessel_walls_px=case.us_vessel_walls_px,
+                                 coupled_columns=case.us_coupled_columns)
 
 
 def _perturbed(T: np.ndarray, spec: CaseSpec, rng: np.random.Generator) -> np.ndarray:

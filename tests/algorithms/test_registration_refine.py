@@ -423,6 +423,15 @@ def test_blocks_of_one_name_add_up_in_the_solver_cost(setup) -> None:
     assert costs["C10"] == total == 2.0 * 2 + 9.0
 
 
+def test_the_observation_checks_its_coupled_columns() -> None:
+    with pytest.raises(ValueError, match="coupled_columns"):
+        UltrasoundObservation(np.zeros((0, 2)), np.array([1e-4, 1e-4]), T_HEAD_US0, (20, 30),
+                              coupled_columns=np.ones(19, bool))
+    us = UltrasoundObservation(np.zeros((0, 2)), np.array([1e-4, 1e-4]), T_HEAD_US0, (20, 30),
+                               coupled_columns=np.arange(20) < 10)
+    assert us.fov.contains(np.array([[5e-4, 1e-3], [1.5e-3, 1e-3]])).tolist() == [True, False]
+
+
 def test_the_preop_model_checks_its_vessels(setup) -> None:
     pre = setup[0].preop
     with pytest.raises(ValueError, match="vessel_of_face"):

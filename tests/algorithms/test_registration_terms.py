@@ -256,9 +256,12 @@ def test_section_of_a_sphere_is_a_circle() -> None:
     assert sec.length() == pytest.approx(2 * np.pi * 0.04, rel=0.01)
 
 
-def test_tumour_leaving_the_image_is_compared_inside_the_field_of_view_only() -> None:
-    # The US image shows only x_us <= w of the section; the mask's outline then runs along
-    # the image border. Without the field of view C7 / C8 see a shift that is not there.
+@pytest.mark.parametrize("cut", ["border", "uncoupled"])
+def test_tumour_leaving_the_image_is_compared_inside_the_field_of_view_only(cut: str) -> None:
+    # The US image shows only x_us <= w of the section: the image ends there ("border"), or
+    # the transducer's elements beyond it are not coupled and image nothing ("uncoupled").
+    # The mask's outline then runs along that edge. Without the field of view C7 / C8 see a
+    # shift that is not there.
     V, F = _box_tumour()
     V = V + np.random.default_rng(2).normal(0, 5e-4, V.shape)  # no vertex on the plane
     xi = xi_from_axis(np.array([-0.008, 0.003, 0.2]), np.array([0.0, 1.0, 0.0]))
@@ -266,6 +269,9 @@ def test_tumour_leaving_the_image_is_compared_inside_the_field_of_view_only() ->
     full = terms.slice_tumour(V, F, T, spacing=2e-4)
     w = float(full.centroid[0]) + 0.003
     fov = np.array([w, 0.06])
+    if cut == "uncoupled":
+        width = float(full.points[:, 0].max()) + 0.005
+        fov = terms.FieldOfView(width, 0.06, np.linspace(0.0, width, 300) <= w)
     border_y = full.points[full.points[:, 0] > w, 1]
     border = np.column_stack([np.full(20, w), np.linspace(border_y.min(), border_y.max(), 20)])
     seen = np.vstack([full.points[full.points[:, 0] <= w], border])  # what the image shows
@@ -286,6 +292,24 @@ def test_tumour_leaving_the_image_is_compared_inside_the_field_of_view_only() ->
     out = terms.slice_tumour(V, F, T, fov=np.array([float(full.points[:, 0].min()) - 0.002,
                                                     0.06]))
     assert out.points.shape == (0, 2) and out.miss >= 0.002 - 1e-4
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.0, 2e-3))
+def test_the_field_of_view_shows_the_coupled_columns_only(seed: int, margin: float) -> None:
+    rng = np.random.default_rng(seed)
+    n, width, depth = 40, 0.02, 0.05
+    cols = rng.random(n) < 0.6
+    fov = terms.FieldOfView(width, depth, cols)
+    xy = rng.uniform([-0.002, -0.002], [width + 0.002, depth + 0.002], (500, 2))
+    inside = terms.in_fov(xy, np.array([width, depth]), margin)
+    pitch = width / (n - 1)
+    # A point is shown when every column within `margin` of it is coupled.
+    lo = np.clip(np.rint((xy[:, 0] - margin) / pitch).astype(int), 0, n - 1)
+    hi = np.clip(np.rint((xy[:, 0] + margin) / pitch).astype(int), 0, n - 1)
+    expected = inside & np.array([cols[a:b + 1].all() for a, b in zip(lo, hi, strict=True)])
+    np.testing.assert_array_equal(fov.contains(xy, margin), expected)
+    np.testing.assert_array_equal(terms.FieldOfView(width, depth).contains(xy, margin), inside)
 
 
 def test_c9_is_the_distance_of_the_profile_to_the_tumour_surface() -> None:

@@ -66,9 +66,11 @@ def test_ultrasound_input_carries_the_image_field_of_view() -> None:
     g = UltrasoundGeometry()
     case = SimpleNamespace(us_profile_px=np.zeros((0, 2)), us_scale=g.scale,
                            T_head_us0=np.eye(4), us_image_size=(g.n_u, g.n_v),
-                           us_vessel_walls_px=((1, np.ones((4, 2))),))
+                           us_vessel_walls_px=((1, np.ones((4, 2))),),
+                           us_coupled_columns=np.arange(g.n_u) < 100)
     us = us_observation(case)
-    np.testing.assert_allclose(us.fov, [g.width, g.depth])
+    np.testing.assert_allclose([us.fov.width, us.fov.depth], [g.width, g.depth])
+    np.testing.assert_array_equal(us.fov.columns, case.us_coupled_columns)
     assert us.vessel_walls_px == case.us_vessel_walls_px
 
 

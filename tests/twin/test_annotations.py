@@ -116,6 +116,16 @@ def test_vessel_walls_are_the_outline_parts_that_border_parenchyma() -> None:
     assert np.linalg.norm(w[1] - [110, 30], axis=1).min() > 12.5
     np.testing.assert_allclose(np.linalg.norm(w[1] - [110, 48], axis=1), 8, atol=1.0)
     assert vessel_walls(np.full((10, 10), Label.PARENCHYMA, np.uint8)) == ()
+    # Elements from column 100 on are not coupled: the image shows nothing there, and the
+    # walls next to it are not walls either.
+    coupled = np.arange(160) < 100
+    w2 = dict(vessel_walls(lab, coupled))
+    assert sorted(w2) == [0, 2]
+    np.testing.assert_array_equal(w2[0], w[0])
+    lab[:, 45:] = Label.PARENCHYMA
+    lab[disc(40, 30, 10)] = Label.VESSEL
+    half = dict(vessel_walls(lab, np.arange(160) < 40))[0]  # a section cut by the coupling
+    assert half[:, 0].max() == 38 and len(half) < 0.6 * len(w[0])
 
 
 def test_registration_case_from_the_twin(twin, renderer) -> None:
@@ -125,6 +135,8 @@ def test_registration_case_from_the_twin(twin, renderer) -> None:
     case = registration_case(twin, frame, us, 0)
     # The default start: probe in the air, so no tumour (nor vessel) in the ultrasound image.
     assert case.us_profile_px.shape == (0, 2) and case.us_vessel_walls_px == ()
+    np.testing.assert_array_equal(case.us_coupled_columns, us.coupled_elements)
+    assert not us.coupled_elements.any() and (us.seen_tumour_ids == -1).all()
     # The preop vessels as one mesh, each face naming its vessel.
     vessels = twin.patient.vessels
     assert len(case.vessel_of_face) == len(case.vessel_faces) == sum(

@@ -72,6 +72,12 @@ class UltrasoundFrame:
         if self.scale.shape != (2,) or self.coupled_elements.shape != (shape[1],):
             raise ValueError("scale must be (2,), coupled_elements (w,)")
 
+    @property
+    def seen_tumour_ids(self) -> np.ndarray:
+        """(h, w) `tumour_ids` where the image shows them: in the coupled columns (an
+        uncoupled element images nothing), -1 elsewhere."""
+        return np.where(self.coupled_elements[None, :], self.tumour_ids, -1).astype(np.int8)
+
 
 def speckle_key(seed: int | np.random.Generator) -> int:
     """A 64-bit speckle key from a seed or a generator (one draw)."""
