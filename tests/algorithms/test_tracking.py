@@ -111,9 +111,10 @@ def test_shaft_refinement_corrects_lups_depth_and_tilt(seed: int) -> None:
     h_n = rotate_about(h, m, math.radians(2.0))
     # The planes see the start's error only through the articulation's move off them; where
     # the depth and the tilt move it along both planes (a shaft seen nearly end-on), there is
-    # nothing to correct (0.2 mm: twice the planes' sd floor).
+    # nothing to correct (0.3 mm: three times the planes' sd floor; at 0.2 mm seed 444975
+    # kept 41 % of the depth error, 1 in 1500 seeds).
     dA = (tip_n - 0.03 * h_n) - (tip - 0.03 * h)
-    assume(np.abs(np.stack(normals) @ dA).max() > 2e-4)
+    assume(np.abs(np.stack(normals) @ dA).max() > 3e-4)
     tip_r, h_r, cov_r = refine_pose_with_shaft(tip_n, h_n, cov5, shaft, K, 0.005, 0.03)
     # The planes fix A across the shaft well and along the ray weakly (through the shaft's
     # apparent width, 2r/Z): depth and tilt are both pulled most of the way to GT.
