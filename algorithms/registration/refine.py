@@ -51,7 +51,7 @@ class ProbeModel:
 
 @dataclass(frozen=True)
 class UltrasoundObservation:
-    """One US image's tumour annotation (and its vessel sections).
+    """One US image's tumour annotation, its vessel walls and coupled columns.
 
     Attributes:
         profile_px: (P, 2) tumour contour (u, v) px; empty when no tumour is seen.
