@@ -4,8 +4,9 @@ Each case is a twin scene (patient, pneumoperitoneum strength, tumour evolution,
 placement error) with the probe swept onto the liver (`ContactSweep`) until the
 ultrasound images the target tumour. The registration gets what a real system has (the
 annotations of `twin.annotations`, with pixel noise and gaps; LUP on the head mask; the
-US tumour mask) and is scored against the GT: base method (Algorithm 5 line 1), + contact
-(lines 1-4), + all terms (Algorithm 5). A full-tumour AR image is written per case.
+US tumour mask and vessel walls in the coupled columns) and is scored against the GT: base
+method (Algorithm 5 line 1), + contact (lines 1-4), + all terms (Algorithm 5). A
+full-tumour AR image is written per case.
 """
 
 from __future__ import annotations
