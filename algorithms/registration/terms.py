@@ -402,10 +402,10 @@ def slice_tumour(tumour_cam: FloatArray, faces: IntArray, T_cam_us_: FloatArray,
     if sec.empty:
         return TumourSlice(np.zeros((0, 2)), np.full(2, np.nan), float(np.abs(local[:, 2]).min()))
     ends = sec.ends[..., :2]
-    if fov is not None:
-        keep = in_fov(ends[:, 0], fov) & in_fov(ends[:, 1], fov)
+    f = as_fov(fov)
+    if f is not None:
+        keep = f.contains(ends[:, 0]) & f.contains(ends[:, 1])
         if not keep.any():
-            f = as_fov(fov)
             w, d = f.width, f.depth
             q = ends.reshape(-1, 2)
             out = np.hypot(np.maximum(np.maximum(-q[:, 0], q[:, 0] - w), 0.0),

@@ -85,7 +85,6 @@ def test_exact_shaft_lines_give_the_gt_plane_normal(seed: int, l1: float, convex
                                T[:3, 1], atol=1e-8)
 
 
-
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1))
 def test_shaft_refinement_corrects_lups_depth_and_tilt(seed: int) -> None:
