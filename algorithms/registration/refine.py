@@ -6,7 +6,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.sparse as sp
@@ -32,7 +32,12 @@ from algorithms.registration.geometry import (
     xi_from_axis,
 )
 from algorithms.registration.model import DeformableModel, Pose
-from algorithms.registration.solver import Block, SolveHistory, levenberg_marquardt
+from algorithms.registration.solver import (
+    Block,
+    ResidualFn,
+    SolveHistory,
+    levenberg_marquardt,
+)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -153,6 +158,9 @@ class RefineOptions:
             model vessel after line 4 is left out of C10 (flag 'vessel_far'): the model has
             it elsewhere than the image (a vessel the base method misplaced, as the vena cava
             behind the liver, or a misnamed one), farther than the refinement can bring it.
+        mirror_min_mm: after round 1's line 9, a model tumour whose centroid lies more than
+            this (mm) off the US plane is also tried mirrored across it, and the lower line-9
+            cost kept (not in the thesis; `_other_side`, flag 'mirrored'); None: not tried.
     """
 
     lambda2: float = 0.1
@@ -191,6 +199,7 @@ class RefineOptions:
     lambda10: float = 1.0
     de_lambda10: float = 1.0
     vessel_gate_mm: float = 20.0
+    mirror_min_mm: float | None = 1.0
     base: BaseOptions = field(default_factory=BaseOptions)
 
 
@@ -204,7 +213,9 @@ class RefineResult:
             'tumour_mismatch' (the preop tumour does not match the US profile: thesis 5.4.4,
             AR should not be shown), 'not_converged', 'probe_unreliable' (the probe pose
             does not fit the probe contour: the base result is returned), 'vessel_far' (a
-            vessel the US shows was left out of C10, `RefineOptions.vessel_gate_mm`).
+            vessel the US shows was left out of C10, `RefineOptions.vessel_gate_mm`),
+            'mirrored' (round 1 kept the tumour mirrored across the US plane,
+            `RefineOptions.mirror_min_mm`).
         pose: D. xi: (5,). theta: rad. e: m.
         tumour_cam: (M, 3) the deformed tumour (for full-tumour AR).
         rounds: per refinement round, the cost of each term (C1-C8, and C9, C10).
@@ -521,9 +532,13 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
                 fns.append(prob.c9_blocks(xi, theta, e, o.lambda9 / len(prob.profile)))
             if o.lambda10 > 0 and prob.has_vessels:
                 fns.append(prob.c10_blocks(xi, theta, e, o.lambda10 / prob.n_wall))
-            pose, hist = levenberg_marquardt(model, pose, prob.combined(*fns), w1=w1,
-                                             free=o.gn_free, max_iter=o.gn_iterations,
-                                             history=hist)
+            fn9 = prob.combined(*fns)
+            pose, hist = levenberg_marquardt(model, pose, fn9, w1=w1, free=o.gn_free,
+                                             max_iter=o.gn_iterations, history=hist)
+            if k == 0 and prob.has_tumour and o.mirror_min_mm is not None:
+                pose, hist, mirrored = _other_side(prob, pose, xi, theta, e, fn9, o, hist)
+                if mirrored:
+                    flags.append("mirrored")
             rounds.append(prob.costs(pose, xi, theta, e))
             # Line 10: convergence on the control-node displacements.
             settled = (not prob.has_tumour or o.converge_c8_mm is None
@@ -545,6 +560,43 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
     return RefineResult(True, "", flags, pose, xi, float(theta), float(e), tum, rounds,
                         base.pose, np.asarray(xi0, dtype=np.float64).copy(),
                         time.perf_counter() - t0, hist, ratio, vol)
+
+
+def _other_side(prob: _Problem, pose: Pose, xi: FloatArray, theta: float, e: float,
+                fn: ResidualFn, o: RefineOptions, hist: SolveHistory
+                ) -> tuple[Pose, SolveHistory, bool]:
+    """Round 1's line 9 once more, and from the tumour mirrored across the US plane.
+
+    The US profile is one section of the tumour, and a tumour matches it with its centre on
+    either side of the plane. Which side line 9 reaches depends on where the tumour starts
+    (a model tumour that starts on the plane goes either way, p1_pneumo in docs). When the
+    model tumour's centroid at `pose` (line 9's result) lies more than o.mirror_min_mm off
+    the plane, line 9 continues from `pose` and also runs from `pose` with the tumour
+    mirrored: its control nodes (`_shift_tumour`) moved across the plane by twice the
+    offset. Both get o.gn_iterations more; the lower line-9 cost is kept (True: the
+    mirrored one).
+    """
+    T = terms.T_cam_us(xi, theta, e, prob.us.T_head_us0)
+    offset = float((prob.model.tumour(pose).mean(axis=0) - T[:3, 3]) @ T[:3, 2])
+    if 1e3 * abs(offset) < o.mirror_min_mm:
+        return pose, hist, False
+    kw = {"w1": o.base.c1_weight, "free": o.gn_free, "max_iter": o.gn_iterations}
+    mirror = _shift_tumour(prob.model, pose, -2.0 * offset * T[:3, 2])
+    other = SolveHistory(list(hist.costs), hist.iterations, hist.seconds)
+    pose, hist = levenberg_marquardt(prob.model, pose, fn, history=hist, **kw)
+    mirror, other = levenberg_marquardt(prob.model, mirror, fn, history=other, **kw)
+    if other.costs[-1]["total"] < hist.costs[-1]["total"]:
+        return mirror, other, True
+    return pose, hist, False
+
+
+def _shift_tumour(model: DeformableModel, pose: Pose, shift: FloatArray) -> Pose:
+    """`pose` with the control nodes that move the tumour displaced by `shift` (cam, m): the
+    tumour moves rigidly by it (the blend weights sum to one), the tissue about it less."""
+    idx = np.unique(model.W_tumour.indices)
+    U = pose.U.copy()
+    U[idx] += pose.R.T @ shift
+    return replace(pose, U=U)
 
 
 def e_range(probe: ProbeModel, fov: terms.FieldOfView | FloatArray | None,

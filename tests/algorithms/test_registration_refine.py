@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -438,3 +440,62 @@ def test_the_preop_model_checks_its_vessels(setup) -> None:
         PreopModel(pre.liver_vertices, pre.liver_faces, pre.tet_nodes, pre.tets,
                    pre.tumour_vertices, pre.tumour_faces, pre.landmarks, pre.vessel_vertices,
                    pre.vessel_faces, pre.vessel_of_face[:-1])
+
+
+def test_round_one_tries_the_tumour_on_the_other_side_of_the_us_plane(setup) -> None:
+    # The US plane cuts the true tumour (the model at rest, 32 mm across) 6 mm off its
+    # centre. A model tumour deformed onto the other side matches the profile nearly as
+    # well: line 9 (C2 + C9, on a soft model that lets the tumour move) stays there.
+    # Mirrored back across the plane it needs less deformation, and its line-9 cost is lower.
+    from algorithms.registration.base import c2_blocks
+    from algorithms.registration.refine import _other_side, _shift_tumour
+    from algorithms.registration.solver import levenberg_marquardt
+
+    model, ann, _, _ = setup
+    rest = model.rest_pose(T_NOMINAL)
+    c = model.tumour(rest).mean(0)
+    n = terms.T_cam_us(_probe_through(c), 0.0, 0.0, T_HEAD_US0)[:3, 2]
+    xi = _probe_through(c + 0.006 * n)
+    T = terms.T_cam_us(xi, 0.0, 0.0, T_HEAD_US0)
+    us = _observation(terms.slice_tumour(model.tumour(rest), model.preop.tumour_faces, T))
+    contour = silhouette_contour(xi[2:], AXIS_X, 0.005, 0.030, K).outline
+    o = RefineOptions()
+    o = replace(o, base=replace(o.base, c1_weight=1.0))
+    prob = _Problem(model, ann, K, contour, us, ProbeModel(), o)
+    fn = prob.combined(c2_blocks(model, ann, K, o.lambda2, o.base.px_scale)[0],
+                       prob.c9_blocks(xi, 0.0, 0.0, o.lambda9 / len(prob.profile)))
+
+    def offset_mm(p) -> float:
+        return 1e3 * float(n @ (model.tumour(p).mean(0) - T[:3, 3]))
+
+    def line9(start):
+        return levenberg_marquardt(model, start, fn, w1=o.base.c1_weight,
+                                   max_iter=o.gn_iterations)
+
+    assert offset_mm(rest) == pytest.approx(-6.0, abs=1e-6)
+    wrong, hist = line9(_shift_tumour(model, rest, 0.009 * n))
+    assert offset_mm(wrong) > 2.0  # line 9 alone keeps the wrong side
+    kept, _, mirrored = _other_side(prob, wrong, xi, 0.0, 0.0, fn, o, hist)
+    assert mirrored and offset_mm(kept) < -4.0
+    # From the true side, the mirrored start loses.
+    right, hist = line9(rest)
+    kept, _, mirrored = _other_side(prob, right, xi, 0.0, 0.0, fn, o, hist)
+    assert not mirrored and offset_mm(kept) < -4.0
+    # A tumour near the plane has no other side to try.
+    near = replace(o, mirror_min_mm=10.0)
+    assert _other_side(prob, right, xi, 0.0, 0.0, fn, near, hist)[0] is right
+
+
+def test_shifting_the_tumour_controls_moves_the_tumour_rigidly(setup) -> None:
+    from algorithms.registration.refine import _shift_tumour
+
+    model = setup[0]
+    rest = model.rest_pose(T_NOMINAL)
+    shift = np.array([0.002, -0.003, 0.001])
+    moved = _shift_tumour(model, rest, shift)
+    np.testing.assert_allclose(model.tumour(moved) - model.tumour(rest),
+                               np.broadcast_to(shift, (len(model.preop.tumour_vertices), 3)),
+                               atol=1e-12)
+    # The tissue about it follows less, the rest of the liver not at all.
+    d = np.linalg.norm(model.surface(moved) - model.surface(rest), axis=1)
+    assert d.max() <= np.linalg.norm(shift) + 1e-12 and np.mean(d == 0.0) > 0.25
