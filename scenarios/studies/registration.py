@@ -353,8 +353,9 @@ def _pct(a: float, b: float) -> str:
     return f"{100.0 * (b - a) / a:+.0f}%" if a > 0 else "n/a"
 
 
-_SHORT = {"probe_unreliable": "probe", "tumour_mismatch": "mismatch",
-          "not_converged": "not_conv", "no_us_tumour": "no_tumour"}
+# One letter per flag of `RefineResult.flags` in the table (its footer spells them out).
+_SHORT = {"tumour_mismatch": "M", "not_converged": "N", "vessel_far": "V", "mirrored": "R",
+          "probe_unreliable": "P", "no_us_tumour": "T"}
 
 
 def format_table(rows: list[dict]) -> str:
@@ -395,14 +396,15 @@ def format_table(rows: list[dict]) -> str:
     if all("gt_e_mm" in r for r in ok):
         lines.append("true e (mm)".ljust(12) + "".join(f"{r['gt_e_mm']:14.2f}" for r in ok))
     lines.append("flags".ljust(12) + "".join(
-        (",".join(_SHORT.get(f, f) for f in r["all"].get("flags", [])) or "-")[:13].rjust(14)
+        (",".join(_SHORT.get(f, f) for f in r["all"].get("flags", [])) or "-").rjust(14)
         for r in ok))
     lines.append("time (s)".ljust(12)
                  + "".join(f"{r['all'].get('seconds', r['seconds']):14.1f}" for r in ok))
     lines.append("* mean over the cases without tumour evolution and with the tumour in the US "
                  "image; TRE = true centroid distance; time = one full registration (Algorithm 5);"
                  " probe pose of All: LUP* (head and shaft) where it gives one, else LUP + C6;"
-                 " (C6): the thesis' LUP + line 2.5 + C6 throughout")
+                 " (C6): the thesis' LUP + line 2.5 + C6 throughout; flags: "
+                 + ", ".join(f"{c} {f}" for f, c in _SHORT.items()))
     return "\n".join(lines)
 
 

@@ -30,6 +30,11 @@ def test_table_gives_changes_from_the_base_and_excludes_evolution_from_the_mean(
     lines = format_table(rows).splitlines()
     row = next(line for line in lines if line.startswith("+ All (C6)"))
     assert row.split()[3:] == ["-60%", "-20%", "+0%", "-33%"]
+    rows[0]["all"]["flags"] = ["tumour_mismatch", "mirrored"]
+    lines = format_table(rows).splitlines()
+    assert next(line for line in lines if line.startswith("flags")).split() == [
+        "flags", "M,R", "-", "-"]
+    assert "M tumour_mismatch" in lines[-1] and "R mirrored" in lines[-1]
 
 
 def test_cases_cover_the_issue_and_perturbation_has_the_asked_size() -> None:
