@@ -125,6 +125,15 @@ def enclosed_volume(vertices: FloatArray, faces: IntArray) -> float:
     return abs(float(np.einsum("ij,ij->", a, np.cross(b, c)))) / 6.0
 
 
+def rigid_fit(A: FloatArray, B: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """R, t minimising sum |R a + t - b|^2 over corresponding points (Kabsch)."""
+    ca, cb = A.mean(0), B.mean(0)
+    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return R, cb - R @ ca
+
+
 def vertex_normals(vertices: FloatArray, faces: IntArray) -> FloatArray:
     """(V, 3) unit area-weighted vertex normals of an outward-oriented surface."""
     tri = vertices[faces]

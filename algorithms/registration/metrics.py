@@ -8,18 +8,14 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-from algorithms.registration.geometry import point_polyline_distance, project, query_surface
+from algorithms.registration.geometry import (
+    point_polyline_distance,
+    project,
+    query_surface,
+    rigid_fit,
+)
 
 FloatArray = NDArray[np.float64]
-
-
-def _kabsch(A: FloatArray, B: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """R, t minimising sum |R a + t - b|^2."""
-    ca, cb = A.mean(0), B.mean(0)
-    U, _, Vt = np.linalg.svd((A - ca).T @ (B - cb))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    R = Vt.T @ D @ U.T
-    return R, cb - R @ ca
 
 
 def tre_us_contour_mm(contour_cam: FloatArray, tumour_vertices: FloatArray,
@@ -49,7 +45,7 @@ def tre_us_contour_mm(contour_cam: FloatArray, tumour_vertices: FloatArray,
     X = P.copy()
     for _ in range(iterations):
         q = query_surface(X, V, tumour_faces)
-        R, t = _kabsch(X, q.point)
+        R, t = rigid_fit(X, q.point)
         Xn = X @ R.T + t
         if np.abs(Xn - X).max() < 1e-7:
             X = Xn
@@ -57,7 +53,7 @@ def tre_us_contour_mm(contour_cam: FloatArray, tumour_vertices: FloatArray,
         X = Xn
     d = query_surface(X, V, tumour_faces).signed
     c = P.mean(0)
-    R_all, t_all = _kabsch(P, X)
+    R_all, t_all = rigid_fit(P, X)
     return {"tre_mm": 1e3 * float(np.sqrt(np.mean(d**2))),
             "rigid_mm": 1e3 * float(np.linalg.norm(R_all @ c + t_all - c)),
             "before_mm": 1e3 * float(np.sqrt(np.mean(d0**2)))}

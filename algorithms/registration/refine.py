@@ -28,6 +28,7 @@ from algorithms.registration.geometry import (
     head_pose,
     probe_samples,
     query_surface,
+    rigid_fit,
     transducer_samples,
     xi_from_axis,
 )
@@ -119,7 +120,12 @@ class RefineOptions:
         mismatch_volume: so does a registered tumour whose volume differs from the preop
             model's by more than this fraction: to fit the profile (C9) the deformation had
             to inflate or shrink it, which the near-incompressible liver (nu = 0.45) does
-            not do (at most 3 % on the study's cases without evolution; docs).
+            not do (at most 3 % on the study's cases without evolution; docs). Tested only
+            on a profile that is sized (mismatch_min_extent): fitted to a sliver, C9 and
+            C10 may squeeze the tumour by more (p0_strong: 0.94-0.97; docs).
+        mismatch_grown: so does a US profile deeper, by more than this fraction, than every
+            cut of the preop tumour parallel to the registered plane: the tumour grew
+            (p0_evolution, 1.4x: 1.20-1.21; at most 0.94 on the other cases; docs).
         lup_tilts_deg, lup_tilt_step_deg, lup_c3_tol_px: the LUP branch choice (line 2.5,
             see `_lup_branch`): head tilts searched (+-, step), and how close to the best C3 a
             branch's C3 must be to compete on contact; lup_tilts_deg = 0 keeps the LUP pose.
@@ -188,6 +194,7 @@ class RefineOptions:
     mismatch_size: float = 0.2
     mismatch_min_extent: float = 0.005
     mismatch_volume: float = 0.05
+    mismatch_grown: float = 0.1
     converge_c8_mm: float | None = 1.0
     max_penetration: float = 0.010
     de_prior_sigma: tuple[float, float, float, float] | None = (np.radians(1.0), 0.0005,
@@ -224,6 +231,9 @@ class RefineResult:
             section (both within the field of view) after refinement; None when not
             measured (no tumour, or a profile under `RefineOptions.mismatch_min_extent`).
         volume_ratio: the registered tumour's volume over the preop model's.
+        section_ratio: depth extent of the US profile over that of the deepest cut of the
+            preop tumour parallel to the registered plane (`_Problem.section_ratio`); None
+            when not measured (no tumour, or no cut inside the field of view).
     """
 
     ok: bool
@@ -241,6 +251,7 @@ class RefineResult:
     history: SolveHistory | None = None
     depth_ratio: float | None = None
     volume_ratio: float = 1.0
+    section_ratio: float | None = None
 
     @property
     def show_ar(self) -> bool:
@@ -336,14 +347,39 @@ class _Problem:
         profile over that of the model tumour's section; None if either is too small."""
         T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
         sl = terms.slice_tumour(tumour, self.tfaces, T, fov=self.fov)
-        dp = float(np.ptp(self.profile[:, 1]))
-        # A profile the image shows only a sliver of (under the extent in depth or width:
-        # a grazing plane, or a tumour the lateral border cuts) is not sized.
-        small = min(dp, float(np.ptp(self.profile[:, 0]))) < self.o.mismatch_min_extent
-        if len(sl.points) < 2 or small:
+        if len(sl.points) < 2 or not self.sized:
             return None
         ds = float(np.ptp(sl.points[:, 1]))
-        return dp / ds if ds > 0 else None
+        return float(np.ptp(self.profile[:, 1])) / ds if ds > 0 else None
+
+    @property
+    def sized(self) -> bool:
+        """Whether the profile spans o.mismatch_min_extent in depth and in width: a profile
+        the image shows only a sliver of (a grazing plane, a tumour the lateral border or the
+        uncoupled columns cut) does not tell the tumour's size."""
+        extent = np.ptp(self.profile, axis=0) if self.has_tumour else np.zeros(2)
+        return float(extent.min()) >= self.o.mismatch_min_extent
+
+    def section_ratio(self, tumour: FloatArray, xi: FloatArray, theta: float, e: float,
+                      step: float = 5e-4) -> float | None:
+        """Depth extent of the US profile over that of the deepest section of the preop
+        tumour (its shape, placed on the registered `tumour` by a rigid fit) by the planes
+        parallel to the US plane, `step` apart, inside the field of view; None when none cuts
+        it there. Above 1, no cut of the preop tumour in this orientation is as deep as the
+        image's: the tumour grew, however the registration deformed it."""
+        pre = self.model.preop.tumour_vertices
+        R, t = rigid_fit(pre, tumour)
+        X = pre @ R.T + t
+        T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
+        z = (X - T[:3, 3]) @ T[:3, 2]
+        deepest = 0.0
+        for dz in np.arange(z.min() + step / 2, z.max(), step):
+            Tz = T.copy()
+            Tz[:3, 3] += dz * T[:3, 2]
+            sl = terms.slice_tumour(X, self.tfaces, Tz, spacing=step, fov=self.fov)
+            if len(sl.points) >= 2:
+                deepest = max(deepest, float(np.ptp(sl.points[:, 1])))
+        return float(np.ptp(self.profile[:, 1])) / deepest if deepest > 0 else None
 
     def costs(self, pose: Pose, xi: FloatArray, theta: float, e: float) -> dict[str, float]:
         m = self.model
@@ -550,16 +586,19 @@ def register(model: DeformableModel, ann: ImageAnnotations, K: FloatArray,
         flags.append("not_converged")
     tum = model.tumour(pose)
     ratio = prob.depth_ratio(tum, xi, theta, e) if prob.has_tumour else None
+    section = prob.section_ratio(tum, xi, theta, e) if prob.has_tumour else None
     tfaces = model.preop.tumour_faces
     vol = enclosed_volume(tum, tfaces) / enclosed_volume(model.preop.tumour_vertices, tfaces)
     # Only a refinement that fitted the ultrasound (lines 5-11) can say the preop tumour does
-    # not match it; after lines 1-4 alone a mismatch is the start's misalignment.
+    # not match it; after lines 1-4 alone a mismatch is the start's misalignment. A sliver
+    # of a profile does not size the tumour, so the volume it was fitted to is not tested.
     if (prob.has_tumour and o.max_rounds > 0
-            and tumour_mismatch(rounds[-1].get("C7", 0.0), ratio, o, vol)):
+            and tumour_mismatch(rounds[-1].get("C7", 0.0), ratio, o,
+                                vol if prob.sized else None, section)):
         flags.append("tumour_mismatch")
     return RefineResult(True, "", flags, pose, xi, float(theta), float(e), tum, rounds,
                         base.pose, np.asarray(xi0, dtype=np.float64).copy(),
-                        time.perf_counter() - t0, hist, ratio, vol)
+                        time.perf_counter() - t0, hist, ratio, vol, section)
 
 
 def _other_side(prob: _Problem, pose: Pose, xi: FloatArray, theta: float, e: float,
@@ -613,12 +652,19 @@ def e_range(probe: ProbeModel, fov: terms.FieldOfView | FloatArray | None,
 
 
 def tumour_mismatch(c7_mm: float, depth_ratio: float | None, o: RefineOptions,
-                    volume_ratio: float = 1.0) -> bool:
+                    volume_ratio: float | None = 1.0, section_ratio: float | None = None
+                    ) -> bool:
     """Thesis 5.4.4: the preop tumour does not match the US profile (AR should not be
     shown) when C7 (mm) stays above o.mismatch_mm, the depth extents differ by more than
-    the factor o.mismatch_size (`_Problem.depth_ratio`; None: not measured), or the
-    registered tumour's volume is off the preop one's by more than o.mismatch_volume."""
-    if c7_mm > o.mismatch_mm or abs(volume_ratio - 1.0) > o.mismatch_volume:
+    the factor o.mismatch_size (`_Problem.depth_ratio`), the registered tumour's volume is
+    off the preop one's by more than o.mismatch_volume, or the profile is deeper than every
+    cut of the preop tumour by more than o.mismatch_grown (`_Problem.section_ratio`). A
+    ratio that is None was not measured."""
+    if c7_mm > o.mismatch_mm:
+        return True
+    if volume_ratio is not None and abs(volume_ratio - 1.0) > o.mismatch_volume:
+        return True
+    if section_ratio is not None and section_ratio > 1.0 + o.mismatch_grown:
         return True
     return bool(depth_ratio is not None
                 and abs(np.log(depth_ratio)) > np.log1p(o.mismatch_size))

@@ -193,6 +193,7 @@ def _scores(case: RegistrationCase, model: DeformableModel, res: RefineResult | 
             out["tre_icp_mm"] = tre_us_contour_mm(X, tum, case.tumour_faces)["tre_mm"]
         out["flags"] = list(res.flags)
         out["volume_ratio"] = res.volume_ratio
+        out["section_ratio"] = res.section_ratio
     return out
 
 

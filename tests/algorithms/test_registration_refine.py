@@ -232,6 +232,32 @@ def test_a_grown_tumour_is_flagged_by_its_depth_extent(setup) -> None:
     prob.profile = prob.profile[np.abs(u - np.median(u)) < 0.0015]
     assert np.ptp(prob.profile[:, 1]) > o.mismatch_min_extent
     assert prob.depth_ratio(prob.model.tumour(pose), xi, 0.0, 0.0) is None
+    assert not prob.sized
+    # Its volume is not tested (None), its growth still is.
+    assert not tumour_mismatch(0.0, None, o, None) and tumour_mismatch(0.0, None, o, None, 1.3)
+
+
+def test_a_grown_tumour_is_deeper_than_every_cut_of_the_preop_tumour(setup) -> None:
+    o = RefineOptions()
+    for scale in (1.0, 1.4):
+        prob, pose, xi = _us_problem(setup, 0.0, scale)
+        tum = prob.model.tumour(pose)
+        # The plane cuts the tumour through its centre, near its deepest cut.
+        assert prob.section_ratio(tum, xi, 0.0, 0.0) == pytest.approx(scale, rel=0.05)
+        # A registration that inflated the model tumour to fit does not hide the growth:
+        # the ratio is to the preop tumour's shape, placed where the registered one is.
+        c = tum.mean(0)
+        assert prob.section_ratio(c + scale * (tum - c), xi, 0.0, 0.0) == pytest.approx(
+            prob.section_ratio(tum, xi, 0.0, 0.0), rel=1e-6)
+        assert tumour_mismatch(0.0, None, o, None, prob.section_ratio(tum, xi, 0.0, 0.0)) == (
+            scale > 1.0)
+    # Where the registered plane cuts the tumour does not matter, only its orientation: a
+    # plane 5 mm off, or one that misses the tumour, gives the same ratio.
+    for off in (0.005, 0.05):
+        moved = xi.copy()
+        moved[2:] += off * terms.T_cam_us(xi, 0.0, 0.0, T_HEAD_US0)[:3, 2]
+        assert prob.section_ratio(tum, moved, 0.0, 0.0) == pytest.approx(
+            prob.section_ratio(tum, xi, 0.0, 0.0), rel=1e-3)
 
 
 def test_without_the_refinement_loop_no_tumour_mismatch_is_claimed(setup) -> None:
