@@ -4,8 +4,9 @@ A registration (thesis chapter 5) is given, besides the preoperative model, the 
 silhouette, the falciform ligament and the lower ridge as polylines of the laparoscopic
 image (thesis 5.3.1: from an automatic segmentor), the probe-head mask, and the tumour
 mask of one ultrasound image. Here they come from the GT deformed meshes, with
-configurable pixel noise and gaps (seeded), and `registration_case` gathers one case
-with the GT that the metrics need.
+configurable pixel noise and gaps (seeded), the US outlines from the GT labels with a
+configurable smooth offset (`OutlineNoise`), and `registration_case` gathers one case with
+the GT that the metrics need.
 
 Image annotations are in undistorted pixel coordinates of the pinhole `K` (thesis 5.3.1:
 images are undistorted before annotation); the probe mask stays in the rendered
@@ -51,6 +52,45 @@ class AnnotationNoise:
             raise ValueError("sigma_px >= 0, gap_fraction in [0, 1), n_gaps >= 0")
         if not self.spacing_px > 0:
             raise ValueError("spacing_px must be > 0")
+
+
+@dataclass(frozen=True, slots=True)
+class OutlineNoise:
+    """How a US outline (the tumour profile, a vessel's wall) departs from the GT label's: a
+    smooth offset along the outline's normal, as a tracing (a sonographer's or a network's)
+    drawn a little inside or outside the boundary over a stretch of it.
+
+    Attributes:
+        sigma_px: RMS of the offset, px (0: the exact label outline).
+        correlation_px: the offset's correlation length along the outline (the sd of the
+            Gaussian that smooths white noise), px.
+    """
+
+    sigma_px: float = 0.0
+    correlation_px: float = 20.0
+
+    def __post_init__(self) -> None:
+        if self.sigma_px < 0 or not self.correlation_px > 0:
+            raise ValueError("sigma_px >= 0 and correlation_px > 0")
+
+
+def offset_outline(outline: np.ndarray, noise: OutlineNoise, rng: np.random.Generator,
+                   fixed: np.ndarray | None = None) -> np.ndarray:
+    """(P, 2) a closed pixel outline (in order, ~1 px apart, as `cv2.findContours` gives it)
+    moved along its normals by a smooth random offset of RMS `noise.sigma_px`; the points
+    `fixed` ((P,) bool) stay where they are."""
+    from scipy.ndimage import gaussian_filter1d
+
+    p = np.asarray(outline, dtype=np.float64).reshape(-1, 2)
+    if noise.sigma_px == 0 or len(p) < 5:
+        return p.copy()
+    t = np.roll(p, -2, axis=0) - np.roll(p, 2, axis=0)  # tangent over 4 px: pixel steps are jagged
+    n = np.stack([t[:, 1], -t[:, 0]], axis=1) / np.maximum(np.linalg.norm(t, axis=1), 1e-9)[:, None]
+    d = gaussian_filter1d(rng.normal(size=len(p)), noise.correlation_px, mode="wrap")
+    d *= noise.sigma_px / max(float(np.sqrt(np.mean(d**2))), 1e-12)
+    if fixed is not None:
+        d[np.asarray(fixed, bool)] = 0.0
+    return p + d[:, None] * n
 
 
 def project_pinhole(X_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -239,25 +279,43 @@ class RegistrationCase:
     vessel_of_face: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
-def tumour_profile(mask: np.ndarray) -> np.ndarray:
-    """(P, 2) (u, v) px outline of the largest blob of a US tumour mask; (0, 2) if empty."""
+def tumour_profile(mask: np.ndarray, noise: OutlineNoise | None = None,
+                   rng: np.random.Generator | None = None,
+                   coupled_columns: np.ndarray | None = None) -> np.ndarray:
+    """(P, 2) (u, v) px outline of the largest blob of a US tumour mask; (0, 2) if empty.
+
+    With `noise` the outline is moved (`offset_outline`; rng default seed 0) except where
+    it is the image's edge, not the tumour's: on the image border, or next to a column
+    whose element is not coupled (`coupled_columns` (w,) bool; the image shows nothing
+    there, so the mask stops at it).
+    """
     m = np.asarray(mask, dtype=np.uint8)
     contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if not contours:
         return np.zeros((0, 2))
-    c = max(contours, key=cv2.contourArea)
-    return c[:, 0, :].astype(np.float64)
+    c = max(contours, key=cv2.contourArea)[:, 0, :]
+    h, w = m.shape
+    edge = (c[:, 0] == 0) | (c[:, 0] == w - 1) | (c[:, 1] == 0) | (c[:, 1] == h - 1)
+    if coupled_columns is not None:
+        dark = ~np.asarray(coupled_columns, bool)
+        edge |= dark[np.clip(c[:, 0] - 1, 0, w - 1)] | dark[np.clip(c[:, 0] + 1, 0, w - 1)]
+    return offset_outline(c, noise or OutlineNoise(), rng or np.random.default_rng(0), edge)
 
 
 def vessel_walls(labels: np.ndarray, coupled_columns: np.ndarray | None = None,
-                 min_area_px: float = 20.0) -> tuple[tuple[int, np.ndarray], ...]:
+                 min_area_px: float = 20.0, noise: OutlineNoise | None = None,
+                 rng: np.random.Generator | None = None
+                 ) -> tuple[tuple[int, np.ndarray], ...]:
     """The walls of the vessel sections of a US label image: per connected section of
     vessel i (label `Label.VESSEL` + i) of at least `min_area_px`, (i, its outline pixels
     (K, 2) (u, v) in order whose neighbours outside the section are all parenchyma). Where
     a section meets the liver's boundary (a vessel that leaves the liver), a tumour or
     another vessel, its outline is theirs, not the vessel's wall, and is left out; so is
     what lies in or next to an uncoupled column (`coupled_columns` (w,) bool: the image
-    shows nothing there)."""
+    shows nothing there). With `noise`, each outline is moved (`offset_outline`; rng
+    default seed 0) before its wall is taken."""
+    noise = noise or OutlineNoise()
+    rng = rng or np.random.default_rng(0)
     lab = np.asarray(labels)
     if coupled_columns is not None:
         lab = np.where(np.asarray(coupled_columns, bool)[None, :], lab, Label.BACKGROUND)
@@ -272,9 +330,9 @@ def vessel_walls(labels: np.ndarray, coupled_columns: np.ndarray | None = None,
         near[:, [0, -1]] = True
         for c in contours:
             p = c[:, 0, :]
-            if cv2.contourArea(c) >= min_area_px and (~near[p[:, 1], p[:, 0]]).any():
-                out.append((int(value) - Label.VESSEL,
-                            p[~near[p[:, 1], p[:, 0]]].astype(np.float64)))
+            wall = ~near[p[:, 1], p[:, 0]]
+            if cv2.contourArea(c) >= min_area_px and wall.any():
+                out.append((int(value) - Label.VESSEL, offset_outline(p, noise, rng)[wall]))
     return tuple(out)
 
 
@@ -287,7 +345,8 @@ def _surface_vertex_of(points: np.ndarray, preop_surface: np.ndarray) -> np.ndar
 def registration_case(twin: Twin, frame: LaparoscopeFrame, us: UltrasoundFrame, tumour: int,
                       geometry: UltrasoundGeometry | None = None,
                       noise: AnnotationNoise | None = None,
-                      rng: np.random.Generator | None = None) -> RegistrationCase:
+                      rng: np.random.Generator | None = None,
+                      us_noise: OutlineNoise | None = None) -> RegistrationCase:
     """Gather one registration case from the twin's current state.
 
     Args:
@@ -297,7 +356,9 @@ def registration_case(twin: Twin, frame: LaparoscopeFrame, us: UltrasoundFrame, 
         tumour: index of the tumour in the US image (the preop model registration uses).
         geometry: the US geometry `us` was made with (its `extrinsic_e` is the GT e; the
             case's `T_head_us0` is the nominal one, e = 0).
-        noise: annotation noise (none by default). rng: for the noise (default seed 0).
+        noise: annotation noise of the laparoscopic image (none by default). rng: for the
+            noise (default seed 0). us_noise: noise of the US tumour profile and vessel walls
+            (none by default).
     """
     noise = noise or AnnotationNoise()
     rng = rng if rng is not None else np.random.default_rng(0)
@@ -330,7 +391,7 @@ def registration_case(twin: Twin, frame: LaparoscopeFrame, us: UltrasoundFrame, 
         falciform=perturb(lines.get("falciform", []), noise, rng),
         ridge=perturb(lines.get("ridge", []), noise, rng),
         mask_head=frame.mask_head.copy(),
-        us_profile_px=tumour_profile(us.seen_tumour_ids == tumour),
+        us_profile_px=tumour_profile(us.seen_tumour_ids == tumour, us_noise, rng, coupled),
         us_scale=us.scale.copy(), T_head_us0=g0.T_head_us(probe),
         probe_radius=probe.radius, head_length=probe.head_length,
         transducer_length=probe.transducer_length, us_start=g.tip_offset,
@@ -340,7 +401,8 @@ def registration_case(twin: Twin, frame: LaparoscopeFrame, us: UltrasoundFrame, 
         gt_T_cam_head=twin.T_cam_head(), gt_e=float(g.extrinsic_e),
         gt_landmarks=marks_cam, us_image_size=(g.n_u, g.n_v),
         mask_shaft=frame.mask_shaft.copy(),
-        us_vessel_walls_px=vessel_walls(us.labels, coupled), us_coupled_columns=coupled,
+        us_vessel_walls_px=vessel_walls(us.labels, coupled, noise=us_noise, rng=rng),
+        us_coupled_columns=coupled,
         vessel_vertices=vessels[0], vessel_faces=vessels[1], vessel_of_face=vessels[2],
     )
 

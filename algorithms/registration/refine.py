@@ -167,6 +167,9 @@ class RefineOptions:
         mirror_min_mm: after round 1's line 9, a model tumour whose centroid lies more than
             this (mm) off the US plane is also tried mirrored across it, and the lower line-9
             cost kept (not in the thesis; `_other_side`, flag 'mirrored'); None: not tried.
+        mirror_iterations: LM iterations of each of the two branches. The mirrored start
+            moves the tissue about the tumour too (vessels included) and needs more than
+            gn_iterations to settle (p1_pneumo with traced outlines: C10 0.66 after 8).
     """
 
     lambda2: float = 0.1
@@ -207,6 +210,7 @@ class RefineOptions:
     de_lambda10: float = 1.0
     vessel_gate_mm: float = 20.0
     mirror_min_mm: float | None = 1.0
+    mirror_iterations: int = 16
     base: BaseOptions = field(default_factory=BaseOptions)
 
 
@@ -612,14 +616,14 @@ def _other_side(prob: _Problem, pose: Pose, xi: FloatArray, theta: float, e: flo
     model tumour's centroid at `pose` (line 9's result) lies more than o.mirror_min_mm off
     the plane, line 9 continues from `pose` and also runs from `pose` with the tumour
     mirrored: its control nodes (`_shift_tumour`) moved across the plane by twice the
-    offset. Both get o.gn_iterations more; the lower line-9 cost is kept (True: the
+    offset. Both get o.mirror_iterations more; the lower line-9 cost is kept (True: the
     mirrored one).
     """
     T = terms.T_cam_us(xi, theta, e, prob.us.T_head_us0)
     offset = float((prob.model.tumour(pose).mean(axis=0) - T[:3, 3]) @ T[:3, 2])
     if 1e3 * abs(offset) < o.mirror_min_mm:
         return pose, hist, False
-    kw = {"w1": o.base.c1_weight, "free": o.gn_free, "max_iter": o.gn_iterations}
+    kw = {"w1": o.base.c1_weight, "free": o.gn_free, "max_iter": o.mirror_iterations}
     mirror = _shift_tumour(prob.model, pose, -2.0 * offset * T[:3, 2])
     other = SolveHistory(list(hist.costs), hist.iterations, hist.seconds)
     pose, hist = levenberg_marquardt(prob.model, pose, fn, history=hist, **kw)

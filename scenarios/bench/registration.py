@@ -34,7 +34,7 @@ def bench_registration(quick: bool = False) -> dict:
         mm) of both.
     """
     reps = 1 if quick else 3
-    case, _ = make_case(CASES[0], seed=0)
+    case, *_ = make_case(CASES[0], seed=0)
     t0 = time.perf_counter()
     model = DeformableModel(preop_model(case))
     t_model = time.perf_counter() - t0

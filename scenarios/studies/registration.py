@@ -46,7 +46,12 @@ from algorithms.tracking.larlus import (
 from algorithms.tracking.shaft import fit_shaft_lines
 from algorithms.tracking.tracker import mask_centroid
 from scenarios.policies import ContactSweep
-from twin.annotations import AnnotationNoise, RegistrationCase, registration_case
+from twin.annotations import (
+    AnnotationNoise,
+    OutlineNoise,
+    RegistrationCase,
+    registration_case,
+)
 from twin.config import DeformationPreset, SceneConfig
 from twin.mjcf import PROBE_RANGES
 from twin.render import LaparoscopeRenderer
@@ -55,6 +60,10 @@ from twin.ultrasound.geometry import UltrasoundGeometry
 from twin.ultrasound.probe import UltrasoundProbe
 
 NOISE = AnnotationNoise(sigma_px=1.0, gap_fraction=0.1, n_gaps=2)
+# The US tumour profile and vessel walls as traced, for the study's second run of Algorithm
+# 5: about 0.4 mm RMS off the label's boundary (0.11 x 0.16 mm pixels), varying over about
+# 2 mm of the outline.
+US_NOISE = OutlineNoise(sigma_px=3.0, correlation_px=15.0)
 LAPAROSCOPE = LaparoscopeCommand(insertion=0.07)  # the whole anterior liver in view
 
 
@@ -107,8 +116,10 @@ QUICK = ("p0_pneumo", "p0_far_off")
 
 
 def make_case(spec: CaseSpec, seed: int, max_steps: int = 900
-              ) -> tuple[RegistrationCase, np.ndarray]:
-    """The registration case of `spec` and its laparoscopic RGB image."""
+              ) -> tuple[RegistrationCase, np.ndarray, RegistrationCase]:
+    """The registration case of `spec` (the US outlines exactly the labels'), its
+    laparoscopic RGB image, and the same case with the US outlines traced (`US_NOISE`; the
+    laparoscopic annotations the same)."""
     from twin.anatomy import generate_patient
 
     patient = None if spec.patient_seed is None else generate_patient(spec.patient_seed)
@@ -142,8 +153,11 @@ def make_case(spec: CaseSpec, seed: int, max_steps: int = 900
         target = int(ids[np.argmax(counts)])
     with LaparoscopeRenderer(twin) as r:
         frame = r.render()
-    rng = np.random.default_rng(np.random.SeedSequence([seed, len(spec.name)]))
-    return registration_case(twin, frame, us, target, geometry, noise=NOISE, rng=rng), frame.rgb
+    seeds = np.random.SeedSequence([seed, len(spec.name)])
+    exact, traced = (registration_case(twin, frame, us, target, geometry, noise=NOISE,
+                                       rng=np.random.default_rng(seeds), us_noise=u)
+                     for u in (None, US_NOISE))
+    return exact, frame.rgb, traced
 
 
 def preop_model(case: RegistrationCase) -> PreopModel:
@@ -310,7 +324,7 @@ def run_case(spec: CaseSpec, seed: int, out: Path) -> dict:
     """Make one case, register it (`register_case`, with the thesis' probe pose as well),
     score, write its AR image."""
     t0 = time.perf_counter()
-    case, rgb = make_case(spec, seed)
+    case, rgb, traced = make_case(spec, seed)
     t_case = time.perf_counter() - t0
     T0 = _perturbed(case.T_cam_preop_nominal, spec,
                     np.random.default_rng(np.random.SeedSequence([seed, 7, len(spec.name)])))
@@ -338,6 +352,10 @@ def run_case(spec: CaseSpec, seed: int, out: Path) -> dict:
                      "show_ar": thesis.show_ar, "seconds": thesis.seconds}
     row["seconds"] = time.perf_counter() - t1
     row["all"]["seconds"] = full.seconds
+    tr = register_case(traced, T0, seed)
+    if tr.full is not None:
+        row["traced"] = {**_scores(traced, tr.model, tr.full, tr.full.pose, tr.ann, tr.us),
+                         "seconds": tr.full.seconds}
     colour = (60, 220, 60) if full.show_ar else (220, 60, 60)
     ar = render_tumour_overlay(rgb, full.tumour_cam, case.tumour_faces, case.K, case.dist,
                                colour, outline_of=case.gt_tumour_vertices)
@@ -382,6 +400,14 @@ def format_table(rows: list[dict]) -> str:
     lines.append("theta (deg)".ljust(12) + th + f"{mean('all', 'theta_err_deg'):10.1f}")
     lines.append("e (mm)".ljust(12) + "".join(f"{r['all']['e_err_mm']:14.2f}" for r in ok)
                  + f"{mean('all', 'e_err_mm'):10.2f}")
+    if ok and all("traced" in r for r in ok):
+        # Algorithm 5 on the same cases with the US outlines traced (`US_NOISE`).
+        lines.append("+ Traced".ljust(12) + "".join(
+            _pct(r["base"]["centroid_mm"], r["traced"]["centroid_mm"]).rjust(14) for r in ok)
+            + _pct(mean("base"), mean("traced")).rjust(10))
+        lines.append("Traced (mm)".ljust(12)
+                     + "".join(f"{r['traced']['centroid_mm']:14.2f}" for r in ok)
+                     + f"{mean('traced'):10.2f}")
     if ok and all("thesis" in r for r in ok):
         # Algorithm 5 from the thesis' probe pose (LUP + line 2.5 + C6's theta).
         lines.append("+ All (C6)".ljust(12) + "".join(
@@ -404,6 +430,7 @@ def format_table(rows: list[dict]) -> str:
     lines.append("* mean over the cases without tumour evolution and with the tumour in the US "
                  "image; TRE = true centroid distance; time = one full registration (Algorithm 5);"
                  " probe pose of All: LUP* (head and shaft) where it gives one, else LUP + C6;"
+                 " Traced: the US outlines traced (about 0.4 mm RMS);"
                  " (C6): the thesis' LUP + line 2.5 + C6 throughout; flags: "
                  + ", ".join(f"{c} {f}" for f, c in _SHORT.items()))
     return "\n".join(lines)
@@ -428,7 +455,7 @@ def study_registration(out: Path, quick: bool = False, seed: int = 0) -> dict:
     rows = [run_case(s, seed, out) for s in specs]
     good = [r for r in rows if "all" in r and _in_mean(r)]
     mean = {}
-    for key in ("base", "contact", "all", "thesis"):
+    for key in ("base", "contact", "all", "thesis", "traced"):
         for f in ("centroid_mm", "surface_mm", "theta_err_deg", "e_err_mm", "tre_icp_mm"):
             v = [r[key][f] for r in good if key in r and f in r[key]]
             if v:

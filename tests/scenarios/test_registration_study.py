@@ -30,6 +30,13 @@ def test_table_gives_changes_from_the_base_and_excludes_evolution_from_the_mean(
     lines = format_table(rows).splitlines()
     row = next(line for line in lines if line.startswith("+ All (C6)"))
     assert row.split()[3:] == ["-60%", "-20%", "+0%", "-33%"]
+    assert not any(line.startswith("+ Traced") for line in lines)
+    for r, traced in zip(rows[:3], (5.0, 12.0, 30.0), strict=True):
+        r["traced"] = {"centroid_mm": traced}
+    lines = format_table(rows).splitlines()
+    row = next(line for line in lines if line.startswith("+ Traced"))
+    assert row.split()[2:] == ["-50%", "-40%", "+200%", "-43%"]
+    assert next(line for line in lines if line.startswith("Traced (mm)")).split()[-1] == "8.50"
     rows[0]["all"]["flags"] = ["tumour_mismatch", "mirrored"]
     lines = format_table(rows).splitlines()
     assert next(line for line in lines if line.startswith("flags")).split() == [

@@ -10,7 +10,9 @@ from hypothesis import strategies as st
 
 from twin.annotations import (
     AnnotationNoise,
+    OutlineNoise,
     liver_silhouette,
+    offset_outline,
     perturb,
     project_pinhole,
     registration_case,
@@ -91,6 +93,44 @@ def test_tumour_profile_of_a_disc() -> None:
     assert tumour_profile(np.zeros((10, 10), bool)).shape == (0, 2)
 
 
+def _disc(shape: tuple[int, int], u: float, v: float, r: float) -> np.ndarray:
+    yy, xx = np.mgrid[:shape[0], :shape[1]]
+    return (xx - u) ** 2 + (yy - v) ** 2 <= r**2
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(0.5, 4.0), st.floats(5.0, 40.0))
+def test_outline_noise_is_a_smooth_normal_offset_of_the_asked_rms(seed: int, sigma: float,
+                                                                  corr: float) -> None:
+    exact = tumour_profile(_disc((200, 200), 100, 100, 60))
+    noise = OutlineNoise(sigma, corr)
+    p = tumour_profile(_disc((200, 200), 100, 100, 60), noise, np.random.default_rng(seed))
+    np.testing.assert_array_equal(
+        p, offset_outline(exact, noise, np.random.default_rng(seed)))  # seeded
+    # Along the normal (the radius, 60 px): the offset from the pixel circle has the asked
+    # RMS (the pixel outline's own 0.5 px steps aside).
+    d = np.linalg.norm(p - 100, axis=1) - np.linalg.norm(exact - 100, axis=1)
+    assert np.sqrt(np.mean(d**2)) == pytest.approx(sigma, rel=0.1)
+    # Smooth: neighbours move together, the more so the longer the correlation.
+    assert np.sqrt(np.mean(np.diff(d) ** 2)) < 2.5 * sigma / corr
+    np.testing.assert_array_equal(tumour_profile(_disc((200, 200), 100, 100, 60)), exact)
+    with pytest.raises(ValueError):
+        OutlineNoise(-1.0)
+
+
+def test_outline_noise_leaves_the_image_edge_where_it_is() -> None:
+    # A disc cut by the image's left border and by uncoupled columns from 130 on: the mask
+    # stops there, and that part of its outline is the image's edge, traced exactly.
+    coupled = np.arange(200) < 130
+    m = _disc((200, 200), 60, 100, 80) & coupled[None, :]
+    exact = tumour_profile(m)
+    p = tumour_profile(m, OutlineNoise(3.0), np.random.default_rng(1), coupled)
+    edge = (exact[:, 0] == 0) | (exact[:, 0] == 129)
+    assert edge.sum() > 100
+    np.testing.assert_array_equal(p[edge], exact[edge])
+    assert np.sqrt(np.mean(np.sum((p - exact)[~edge] ** 2, axis=1))) > 2.0
+
+
 def test_vessel_walls_are_the_outline_parts_that_border_parenchyma() -> None:
     lab = np.full((120, 160), Label.PARENCHYMA, np.uint8)
     yy, xx = np.mgrid[:120, :160]
@@ -126,6 +166,11 @@ def test_vessel_walls_are_the_outline_parts_that_border_parenchyma() -> None:
     lab[disc(40, 30, 10)] = Label.VESSEL
     half = dict(vessel_walls(lab, np.arange(160) < 40))[0]  # a section cut by the coupling
     assert half[:, 0].max() == 38 and len(half) < 0.6 * len(w[0])
+    # With outline noise the same wall points are kept, each moved off the circle.
+    noisy = dict(vessel_walls(lab, np.arange(160) < 40, noise=OutlineNoise(2.0)))[0]
+    assert noisy.shape == half.shape
+    r = np.linalg.norm(noisy - [40, 30], axis=1) - np.linalg.norm(half - [40, 30], axis=1)
+    assert 0.5 < np.sqrt(np.mean(r**2)) < 4.0
 
 
 def test_registration_case_from_the_twin(twin, renderer) -> None:
