@@ -76,9 +76,9 @@ class OutlineNoise:
 
 def offset_outline(outline: np.ndarray, noise: OutlineNoise, rng: np.random.Generator,
                    fixed: np.ndarray | None = None) -> np.ndarray:
-    """(P, 2) a closed pixel outline (in order, ~1 px apart, as `cv2.findContours` gives it)
-    moved along its normals by a smooth random offset of RMS `noise.sigma_px`; the points
-    `fixed` ((P,) bool) stay where they are."""
+    """`outline`, a closed pixel outline (P, 2) in order and ~1 px apart as
+    `cv2.findContours` gives it, moved along its normals by a smooth random offset of RMS
+    `noise.sigma_px`; the points `fixed` ((P,) bool) stay where they are."""
     from scipy.ndimage import gaussian_filter1d
 
     p = np.asarray(outline, dtype=np.float64).reshape(-1, 2)
