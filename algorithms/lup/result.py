@@ -147,3 +147,10 @@ class LupResult:
             raise ValueError("labels must have shape (N,) matching contour")
         if self.ok != (self.reason == ""):
             raise ValueError("reason must be '' exactly when ok")
+
+    @property
+    def silhouette_points(self) -> FloatArray:
+        """(M, 2) the contour points on the head's silhouette: the lines' and the cap's
+        (not the back's, nor the outliers)."""
+        return self.contour[np.isin(self.labels, [Label.LINE_PLUS, Label.LINE_MINUS,
+                                                  Label.CAP])]

@@ -376,9 +376,8 @@ def larlus_pose(lup: LupResult, shaft: ShaftLines, K: FloatArray,
 
     s, n, bend, reason = plane(h)
     if not reason and o.fit_contour:
-        keep = np.isin(lup.labels, ["line+", "line-", "cap"])
-        tip, h, cov_fit = fit_head_on_contour(tip, h, lup.contour[keep], shaft, K, o.radius,
-                                              o.head_length, o.shaft_weight)
+        tip, h, cov_fit = fit_head_on_contour(tip, h, lup.silhouette_points, shaft, K,
+                                              o.radius, o.head_length, o.shaft_weight)
         cov5 = cov_fit if np.isfinite(cov_fit).all() else cov5
         s, n, bend, reason = plane(h)
     if reason:

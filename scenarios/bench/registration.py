@@ -43,7 +43,6 @@ def bench_registration(quick: bool = False) -> dict:
     probe = ProbeModel(case.probe_radius, case.head_length, case.transducer_length,
                        case.us_start)
     lup, xi0, theta0, _ = probe_start(case)
-    keep = np.isin(lup.labels, ["line+", "line-", "cap"])
     t_base, t_full, c_base, c_full, base, full = [], [], [], [], None, None
     for _ in range(reps):
         t, c = time.perf_counter(), time.process_time()
@@ -51,7 +50,7 @@ def bench_registration(quick: bool = False) -> dict:
         t_base.append(time.perf_counter() - t)
         c_base.append(time.process_time() - c)
         t, c = time.perf_counter(), time.process_time()
-        full = register(model, ann, case.K, case.T_cam_preop_nominal, lup.contour[keep],
+        full = register(model, ann, case.K, case.T_cam_preop_nominal, lup.silhouette_points,
                         xi0, us, probe, RefineOptions(), theta0=theta0)
         t_full.append(time.perf_counter() - t)
         c_full.append(time.process_time() - c)

@@ -307,9 +307,8 @@ def register_case(case: RegistrationCase, T0: np.ndarray, seed: int,
 
     def run(lup: LupResult, xi: np.ndarray, theta: float | None, rounds: int | None = None
             ) -> RefineResult:
-        keep = np.isin(lup.labels, ["line+", "line-", "cap"])
         oo = o if rounds is None else replace(o, max_rounds=rounds)
-        return register(model, ann, case.K, T0, lup.contour[keep], xi, us, probe, oo,
+        return register(model, ann, case.K, T0, lup.silhouette_points, xi, us, probe, oo,
                         reg.base, theta0=theta)
 
     reg.contact = run(lup, xi0, theta0, rounds=0)

@@ -73,6 +73,9 @@ def test_back_cap_and_outliers_are_classified_with_a_back_hint(pose, seed):
     n_out = len(c.outline)
     assert np.mean(res.labels[n_out:] == Label.OUTLIER) > 0.6
     assert np.sum(res.labels[:n_out] == Label.BACK) >= 30
+    # The silhouette's points: the contour without the back's and the outliers.
+    other = np.isin(res.labels, [Label.BACK, Label.OUTLIER])
+    np.testing.assert_array_equal(res.silhouette_points, res.contour[~other])
 
 
 def _quantisation_bound(res, tip, axis, delta_px: float = 0.5) -> np.ndarray:
