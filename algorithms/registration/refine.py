@@ -308,9 +308,8 @@ class _Problem:
                          gate_mm: float) -> list[int]:
         """Leave out of C10 the vessels whose wall points lie farther than `gate_mm` (mean)
         from their model vessel at this start; returns their indices."""
-        T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
-        far = [i for (i, _, p), s in zip(self.walls, self.vessel_surfaces(pose), strict=True)
-               if 1e3 * terms.c9_profile_surface(terms.us_points_cam(p, T), s) > gate_mm]
+        d = self.wall_distances(self.vessel_surfaces(pose), xi, theta, e)
+        far = [i for (i, *_), di in zip(self.walls, d, strict=True) if 1e3 * di > gate_mm]
         self.walls = [w for w in self.walls if w[0] not in far]
         return far
 
@@ -337,13 +336,20 @@ class _Problem:
         V = self.model.vessels(pose)
         return [SurfaceIndex(V, faces) for _, faces, _ in self.walls]
 
+    def wall_distances(self, vessels: list[SurfaceIndex], xi: FloatArray, theta: float,
+                       e: float) -> list[float]:
+        """Per vessel of C10, C9's distance (mean, m) of its wall points, placed by this pose
+        of the US plane, to its model vessel (`vessels`: `vessel_surfaces`)."""
+        T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
+        return [terms.c9_profile_surface(terms.us_points_cam(p, T), s)
+                for (*_, p), s in zip(self.walls, vessels, strict=True)]
+
     def c10_mm(self, vessels: list[SurfaceIndex], xi: FloatArray, theta: float, e: float
                ) -> float:
-        """C10 in mm for one pose of the US plane: C9's distance, of each vessel's wall
-        points to its model vessel (`vessels`: `vessel_surfaces`), over all the points."""
-        T = terms.T_cam_us(xi, theta, e, self.us.T_head_us0)
-        return 1e3 * sum(len(p) * terms.c9_profile_surface(terms.us_points_cam(p, T), s)
-                         for (*_, p), s in zip(self.walls, vessels, strict=True)) / self.n_wall
+        """C10 in mm for one pose of the US plane: `wall_distances` over all the points."""
+        d = self.wall_distances(vessels, xi, theta, e)
+        total = sum(len(p) * di for (*_, p), di in zip(self.walls, d, strict=True))
+        return 1e3 * total / self.n_wall
 
     def depth_ratio(self, tumour: FloatArray, xi: FloatArray, theta: float, e: float
                     ) -> float | None:
