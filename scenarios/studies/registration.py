@@ -261,8 +261,9 @@ def probe_start(case: RegistrationCase, use_shaft: bool = True
 class Registration:
     """The registrations of one case: Algorithm 5 line 1 (base), lines 1-4 (contact), all
     of it (full), each from the probe pose of `probe_start` (LUP* where the shaft gives
-    it, see `sixdof`), and all of it from the thesis' probe pose, LUP + line 2.5 + C6's
-    theta (thesis; None when not asked for or when `full` already started from it)."""
+    it, see `sixdof`; xi0, theta0: that pose), and all of it from the thesis' probe pose,
+    LUP + line 2.5 + C6's theta (thesis; None when not asked for or when `full` already
+    started from it)."""
 
     model: DeformableModel
     ann: ImageAnnotations
@@ -273,6 +274,8 @@ class Registration:
     full: RefineResult | None = None
     sixdof: SixDofEstimate | None = None
     thesis: RefineResult | None = None
+    xi0: np.ndarray | None = None
+    theta0: float | None = None
 
     @property
     def reason(self) -> str:
@@ -287,21 +290,29 @@ class Registration:
 
 def register_case(case: RegistrationCase, T0: np.ndarray, seed: int,
                   full: bool = True, options: RefineOptions | None = None,
-                  use_shaft: bool = True, thesis: bool = False) -> Registration:
+                  use_shaft: bool = True, thesis: bool = False,
+                  like: Registration | None = None) -> Registration:
     """Register `case` from the initial placement `T0` (camera <- preop): the base method,
     then (when LUP and the base succeed) lines 1-4, then, if `full`, Algorithm 5
     (`options`: its settings, default `RefineOptions(seed=seed)`; lines 1-4 use the same
     with max_rounds = 0), from the probe pose of `probe_start(use_shaft)`; and, if
-    `thesis` too, Algorithm 5 from the thesis' probe pose (LUP + line 2.5 + C6)."""
-    model = DeformableModel(preop_model(case))
-    ann = ImageAnnotations(case.silhouette, case.falciform, case.ridge)
+    `thesis` too, Algorithm 5 from the thesis' probe pose (LUP + line 2.5 + C6).
+
+    `like`: a registration of this case with other US annotations (the traced ones); its
+    model, base method and probe pose, which do not use the ultrasound, are reused."""
     us = us_observation(case)
     probe = ProbeModel(case.probe_radius, case.head_length, case.transducer_length,
                        case.us_start)
-    lup, xi0, theta0, sixdof = probe_start(case, use_shaft)
     o = options or RefineOptions(seed=seed)
-    reg = Registration(model, ann, us, lup, reg_prp_to_lap(model, ann, case.K, T0, o.base),
-                       sixdof=sixdof)
+    if like is None:
+        model = DeformableModel(preop_model(case))
+        ann = ImageAnnotations(case.silhouette, case.falciform, case.ridge)
+        lup, xi0, theta0, sixdof = probe_start(case, use_shaft)
+        base = reg_prp_to_lap(model, ann, case.K, T0, o.base)
+    else:
+        model, ann, lup, sixdof, base = like.model, like.ann, like.lup, like.sixdof, like.base
+        xi0, theta0 = like.xi0, like.theta0
+    reg = Registration(model, ann, us, lup, base, sixdof=sixdof, xi0=xi0, theta0=theta0)
     if not lup.ok or not reg.base.ok:
         return reg
 
@@ -351,7 +362,7 @@ def run_case(spec: CaseSpec, seed: int, out: Path) -> dict:
                      "show_ar": thesis.show_ar, "seconds": thesis.seconds}
     row["seconds"] = time.perf_counter() - t1
     row["all"]["seconds"] = full.seconds
-    tr = register_case(traced, T0, seed)
+    tr = register_case(traced, T0, seed, like=reg)
     if tr.full is not None:
         row["traced"] = {**_scores(traced, tr.model, tr.full, tr.full.pose, tr.ann, tr.us),
                          "seconds": tr.full.seconds}

@@ -63,7 +63,7 @@ def test_quick_study_runs_end_to_end(tmp_path) -> None:
 
     r = study_registration(tmp_path, quick=True, seed=0)
     assert len(r["cases"]) == 2
-    assert all("all" in c for c in r["cases"])
+    assert all("all" in c and "traced" in c for c in r["cases"])
     assert (tmp_path / "p0_pneumo_ar.png").exists()
     assert r["mean"]["base_centroid_mm"] < 10.0
     assert r["mean"]["seconds"] < 60.0
